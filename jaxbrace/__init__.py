@@ -1,0 +1,57 @@
+"""jaxbrace: differentiable dynamics and interaction control of a robotic scoliosis brace.
+
+Three stacked 6-6 Stewart-Gough platforms (four rings, 18 linear actuators), after
+Farhadiyadkuri & Zhang. Importing jaxbrace turns on float64 (physics needs it).
+
+Coordinates: q (18,) = rings B, C, D x [displacement of the ring origin (m), rotation
+vector (rad)] relative to the home pose of Table 2; qd = dq/dt (see `_types.py`).
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+# Types
+from ._types import Brace as Brace
+from ._types import State as State
+from ._types import Torso as Torso
+
+# Configs
+from ._config import ConfigError as ConfigError
+from ._config import load_scenario_dict as load_scenario_dict
+from ._loading import load_config as load_config
+from ._loading import load_torso as load_torso
+
+# Kinematics
+from ._kinematics import FK_CONVERGED as FK_CONVERGED
+from ._kinematics import FK_NOT_CONVERGED as FK_NOT_CONVERGED
+from ._kinematics import FK_SINGULAR as FK_SINGULAR
+from ._kinematics import FKResult as FKResult
+from ._kinematics import attachment_points as attachment_points
+from ._kinematics import forward_kinematics as forward_kinematics
+from ._kinematics import jacobian as jacobian
+from ._kinematics import leg_directions as leg_directions
+from ._kinematics import leg_lengths as leg_lengths
+from ._kinematics import platform_condition_numbers as platform_condition_numbers
+from ._kinematics import ring_poses as ring_poses
+
+# Dynamics
+from ._dynamics import centre_of_mass_positions as centre_of_mass_positions
+from ._dynamics import coriolis_forces as coriolis_forces
+from ._dynamics import coriolis_matrix as coriolis_matrix
+from ._dynamics import gravity_forces as gravity_forces
+from ._dynamics import kinetic_energy as kinetic_energy
+from ._dynamics import mass_matrix as mass_matrix
+from ._dynamics import potential_energy as potential_energy
+from ._eom import forward_dynamics as forward_dynamics
+from ._eom import generalized_inverse_dynamics as generalized_inverse_dynamics
+from ._eom import inverse_dynamics as inverse_dynamics
+from ._eom import total_energy as total_energy
+from ._torso import torso_energy as torso_energy
+from ._torso import torso_wrench as torso_wrench
+
+# Simulation
+from ._integrate import INTEGRATORS as INTEGRATORS
+from ._integrate import rollout as rollout
+from ._integrate import step as step
+from ._trajectory import cubic_trajectory as cubic_trajectory

@@ -1,0 +1,250 @@
+"""Loading and validating the TOML configs in `configs/`.
+
+Every check raises `ConfigError` (a ValueError) that names the file, the field and
+what was expected. Nothing is defaulted silently: a field is either present or has a
+default written in this module's schema.
+"""
+
+import math
+import tomllib
+from pathlib import Path
+
+import numpy as np
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+DEFAULT_BRACE = CONFIG_DIR / "brace.toml"
+DEFAULT_TORSO = CONFIG_DIR / "torso.toml"
+DEFAULT_SCENARIO = CONFIG_DIR / "scenario.toml"
+
+# Platform Jacobians (dimensionless, see platform_condition_numbers) worse than this
+# are rejected as (near-)singular geometry. The paper's repaired geometry gives ~20-60.
+MAX_PLATFORM_CONDITION = 1e4
+
+
+class ConfigError(ValueError):
+    """A config file is malformed; the message names the file and the field."""
+
+
+class _Reader:
+    """Typed access to one TOML table, recording which keys were used."""
+
+    def __init__(self, path, data, section):
+        self.path, self.section = path, section
+        if section not in data:
+            self.fail(None, "missing section")
+        self.table = data[section]
+        if not isinstance(self.table, dict):
+            self.fail(None, "expected a table")
+        self.used = set()
+
+    def fail(self, key, message):
+        field = f"[{self.section}]" if key is None else f"[{self.section}].{key}"
+        raise ConfigError(f"{self.path}: {field}: {message}")
+
+    def array(self, key, shape, *, positive=False, nonnegative=False, default=None):
+        self.used.add(key)
+        if key not in self.table:
+            if default is None:
+                self.fail(key, f"missing (expected an array of shape {shape})")
+            value = default
+        else:
+            value = self.table[key]
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            self.fail(key, f"expected numbers of shape {shape}, got {value!r}")
+        if arr.shape != tuple(shape):
+            self.fail(key, f"expected shape {tuple(shape)}, got {arr.shape}")
+        if not np.all(np.isfinite(arr)):
+            self.fail(key, "contains NaN or infinity")
+        if positive and not np.all(arr > 0):
+            self.fail(key, "every entry must be > 0")
+        if nonnegative and not np.all(arr >= 0):
+            self.fail(key, "every entry must be >= 0")
+        return arr
+
+    def number(self, key, *, positive=False, nonnegative=False, default=None, maximum=None):
+        arr = self.array(key, (), positive=positive, nonnegative=nonnegative, default=default)
+        if maximum is not None and arr > maximum:
+            self.fail(key, f"must be <= {maximum}")
+        return float(arr)
+
+    def string(self, key, choices, default=None):
+        self.used.add(key)
+        value = self.table.get(key, default)
+        if value is None:
+            self.fail(key, f"missing (expected one of {choices})")
+        if value not in choices:
+            self.fail(key, f"expected one of {choices}, got {value!r}")
+        return value
+
+    def done(self):
+        unknown = sorted(set(self.table) - self.used)
+        if unknown:
+            self.fail(unknown[0], f"unknown key (known keys: {sorted(self.used)})")
+
+
+def _read_toml(path):
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            return path, tomllib.load(f)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: file not found") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+
+
+def _check_sections(path, data, known):
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ConfigError(f"{path}: [{unknown[0]}]: unknown section (known: {sorted(known)})")
+
+
+def _check_inertia(reader, key, diag):
+    """Principal moments must be positive and satisfy the triangle inequality."""
+    diag = np.atleast_2d(diag)
+    for row in diag:
+        a, b, c = row
+        if not (a + b >= c and b + c >= a and a + c >= b):
+            reader.fail(key, f"principal moments {row.tolist()} violate the triangle inequality "
+                             "(not a physical rigid-body inertia)")
+
+
+def load_brace_arrays(path=None):
+    """Read and validate a brace config; returns a dict of float64 numpy arrays in SI units."""
+    path, data = _read_toml(DEFAULT_BRACE if path is None else path)
+    _check_sections(path, data, ["geometry", "rings", "limbs", "actuators", "environment"])
+
+    geo = _Reader(path, data, "geometry")
+    if geo.string("units", ["mm", "m"]) == "mm":
+        scale = 1e-3
+    else:
+        scale = 1.0
+    geo.string("ring_frame", ["centroid"], default="centroid")
+    points = {k: geo.array(k, (3, 6)).T * scale for k in ["a1", "b1", "a2", "b2", "a3", "b3"]}
+    geo.done()
+    for k, p in points.items():
+        if np.linalg.matrix_rank(p - p.mean(0), tol=1e-4) < 2:
+            geo.fail(k, "the six joints are (nearly) collinear: singular platform geometry")
+
+    # Body frames at the centroid of the joints each moving ring carries.
+    origins = np.stack([
+        np.concatenate([points["b1"], points["a2"]]).mean(0),
+        np.concatenate([points["b2"], points["a3"]]).mean(0),
+        points["b3"].mean(0),
+    ])
+    lower_world = np.stack([points["a1"], points["a2"], points["a3"]])
+    upper_world = np.stack([points["b1"], points["b2"], points["b3"]])
+    lower_origins = np.concatenate([np.zeros((1, 3)), origins[:2]])
+    lower_points = lower_world - lower_origins[:, None, :]
+    upper_points = upper_world - origins[:, None, :]
+
+    lengths = np.linalg.norm(upper_world - lower_world, axis=-1).reshape(18)
+    for i, length in enumerate(lengths):
+        if not length > 1e-3:
+            sgp, leg = divmod(i, 6)
+            geo.fail(f"a{sgp + 1}/b{sgp + 1}", f"leg {leg + 1} has length {length * 1e3:.3g} mm "
+                                              "(expected > 1 mm)")
+
+    rings = _Reader(path, data, "rings")
+    ring_mass = rings.array("mass_kg", (3,), positive=True)
+    ring_diag = rings.array("inertia_diag_kg_m2", (3, 3), positive=True)
+    _check_inertia(rings, "inertia_diag_kg_m2", ring_diag)
+    rings.done()
+
+    limbs = _Reader(path, data, "limbs")
+    cyl_mass = limbs.array("cylinder_mass_kg", (3, 6), positive=True).reshape(18)
+    cyl_com = limbs.array("cylinder_com_mm", (3, 6), positive=True).reshape(18) * scale
+    pis_mass = limbs.array("piston_mass_kg", (3, 6), positive=True).reshape(18)
+    pis_com = limbs.array("piston_com_mm", (3, 6), positive=True).reshape(18) * scale
+    cyl_diag = limbs.array("cylinder_inertia_diag_kg_m2", (3,), positive=True)
+    pis_diag = limbs.array("piston_inertia_diag_kg_m2", (3,), positive=True)
+    _check_inertia(limbs, "cylinder_inertia_diag_kg_m2", cyl_diag)
+    _check_inertia(limbs, "piston_inertia_diag_kg_m2", pis_diag)
+    for name, diag in [("cylinder", cyl_diag), ("piston", pis_diag)]:
+        if not np.isclose(diag[1], diag[2], rtol=1e-9):
+            limbs.fail(f"{name}_inertia_diag_kg_m2",
+                       "the two transverse moments must be equal (axisymmetric leg body)")
+    limbs.done()
+
+    act = _Reader(path, data, "actuators")
+    stroke = act.number("stroke_mm", positive=True) * scale
+    max_force = act.number("max_force_n", positive=True)
+    act.done()
+    if stroke >= lengths.min():
+        act.fail("stroke_mm", f"stroke {stroke * 1e3:.3g} mm reaches a zero-length leg "
+                              f"(shortest leg {lengths.min() * 1e3:.3g} mm)")
+
+    env = _Reader(path, data, "environment")
+    gravity = env.array("gravity_m_s2", (3,))
+    env.done()
+
+    return dict(
+        path=path,
+        lower_points=lower_points,
+        upper_points=upper_points,
+        ring_origins=origins,
+        ring_mass=ring_mass,
+        ring_inertia=np.stack([np.diag(d) for d in ring_diag]),
+        cylinder_mass=cyl_mass,
+        cylinder_com=cyl_com,
+        cylinder_inertia=np.full(18, cyl_diag[1]),
+        piston_mass=pis_mass,
+        piston_com=pis_com,
+        piston_inertia=np.full(18, pis_diag[1]),
+        home_lengths=lengths,
+        stroke=np.full(18, stroke),
+        max_force=np.full(18, max_force),
+        gravity=gravity,
+    )
+
+
+def load_torso_arrays(path=None):
+    """Read and validate a torso config; returns a dict of float64 numpy arrays."""
+    path, data = _read_toml(DEFAULT_TORSO if path is None else path)
+    _check_sections(path, data, ["torso"])
+    t = _Reader(path, data, "torso")
+    out = dict(
+        mass=t.array("mass", (3, 6), nonnegative=True),
+        damping=t.array("damping", (3, 6), nonnegative=True),
+        stiffness=t.array("stiffness", (3, 6), nonnegative=True),
+        rest_pose=t.array("rest_pose", (18,), default=np.zeros(18)),
+    )
+    t.done()
+    return out
+
+
+def load_scenario_dict(path=None, extra_sections=()):
+    """Read and validate the common scenario sections; returns (path, data, dict).
+
+    `extra_sections` lets later layers (controllers) declare sections they read.
+    """
+    path, data = _read_toml(DEFAULT_SCENARIO if path is None else path)
+    _check_sections(path, data, ["simulation", "trajectory", *extra_sections])
+    sim = _Reader(path, data, "simulation")
+    dt = sim.number("dt_s", positive=True, maximum=0.1)
+    duration = sim.number("duration_s", positive=True)
+    integrator = sim.string("integrator", ["rk4", "semi_implicit_euler"], default="rk4")
+    sim.done()
+    if duration < dt:
+        sim.fail("duration_s", f"shorter than one time step dt_s = {dt}")
+    n_steps = int(round(duration / dt))
+    if not math.isclose(n_steps * dt, duration, rel_tol=1e-9, abs_tol=1e-12):
+        sim.fail("duration_s", f"{duration} s is not a whole number of steps of dt_s = {dt}")
+
+    traj = _Reader(path, data, "trajectory")
+    disp = traj.array("displacement_mm", (3, 6))
+    t_move = traj.number("move_duration_s", positive=True)
+    traj.done()
+    if t_move > duration:
+        traj.fail("move_duration_s", f"{t_move} s exceeds the simulation duration {duration} s")
+    scenario = dict(
+        dt=dt,
+        n_steps=n_steps,
+        integrator=integrator,
+        # mm for translations, rad for rotations as written
+        displacement=np.concatenate([disp[:, :3] * 1e-3, disp[:, 3:]], axis=1).reshape(18),
+        move_duration=t_move,
+    )
+    return path, data, scenario

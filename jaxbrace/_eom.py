@@ -1,0 +1,57 @@
+"""Equations of motion of brace plus torso, paper Eq. (1):
+
+    M(q) qdd + C(q, qd) qd + G(q) + F_e + F_d = J(q)^T tau,
+
+with F_e from the torso model (its mass term moves to the left-hand side) and
+F_d an optional generalised disturbance.
+"""
+
+import jax.numpy as jnp
+
+from ._dynamics import coriolis_forces, gravity_forces, kinetic_energy, mass_matrix, potential_energy
+from ._kinematics import jacobian
+from ._torso import torso_energy, torso_wrench
+from ._types import Brace, State, Torso
+
+
+def _torso_free_wrench(torso: Torso, q, qd):
+    return torso_wrench(torso, q, qd, jnp.zeros_like(q))
+
+
+def forward_dynamics(brace: Brace, torso: Torso, q, qd, tau, disturbance=None):
+    """(18,) qdd given pose q (18,), velocity qd (18,) and actuator forces tau (18,) in N."""
+    mass = mass_matrix(brace, q) + jnp.diag(torso.mass.reshape(-1))
+    rhs = (
+        jacobian(brace, q).T @ tau
+        - coriolis_forces(brace, q, qd)
+        - gravity_forces(brace, q)
+        - _torso_free_wrench(torso, q, qd)
+    )
+    if disturbance is not None:
+        rhs = rhs - disturbance
+    return jnp.linalg.solve(mass, rhs)
+
+
+def generalized_inverse_dynamics(brace: Brace, torso: Torso, q, qd, qdd, disturbance=None):
+    """(18,) J^T tau needed for the motion (q, qd, qdd) against the torso."""
+    out = (
+        mass_matrix(brace, q) @ qdd
+        + coriolis_forces(brace, q, qd)
+        + gravity_forces(brace, q)
+        + torso_wrench(torso, q, qd, qdd)
+    )
+    if disturbance is not None:
+        out = out + disturbance
+    return out
+
+
+def inverse_dynamics(brace: Brace, torso: Torso, q, qd, qdd, disturbance=None):
+    """(18,) actuator forces tau (N) that produce the motion (q, qd, qdd) against the torso."""
+    wrench = generalized_inverse_dynamics(brace, torso, q, qd, qdd, disturbance)
+    return jnp.linalg.solve(jacobian(brace, q).T, wrench)
+
+
+def total_energy(brace: Brace, torso: Torso, state: State):
+    """Kinetic + gravitational energy of the brace plus kinetic + elastic energy of the torso (J)."""
+    q, qd = state
+    return kinetic_energy(brace, q, qd) + potential_energy(brace, q) + torso_energy(torso, q, qd)

@@ -1,0 +1,56 @@
+"""State and parameter pytrees. Every field is an array leaf (float64, SI units).
+
+Bodies are numbered 0 (fixed ring A), 1, 2, 3 (moving rings B, C, D). Platform k
+(SGP k+1, k = 0, 1, 2) joins body k (its lower ring) to body k+1 (its upper ring).
+Legs are ordered SGP 1 legs 1-6, SGP 2 legs 1-6, SGP 3 legs 1-6.
+
+Generalised coordinates q (18,) are three moving rings x [displacement of the ring
+origin from its home position (m), rotation vector of the ring relative to its home
+orientation, expressed in {A} (rad)]; q = 0 is the home pose of Table 2. The
+generalised velocity is the true time derivative dq/dt (not a twist): the world
+angular velocity of ring k is left_jacobian(theta_k) @ dtheta_k/dt.
+"""
+
+from typing import NamedTuple
+
+import jax
+
+
+class Brace(NamedTuple):
+    """Geometry and inertia of the three stacked 6-6 Stewart-Gough platforms."""
+
+    lower_points: jax.Array  # (3, 6, 3) leg base points on body k, in body k's frame (m)
+    upper_points: jax.Array  # (3, 6, 3) leg top points on body k+1, in body k+1's frame (m)
+    ring_origins: jax.Array  # (3, 3) home positions of the frames of rings B, C, D in {A} (m)
+    ring_mass: jax.Array  # (3,) kg
+    ring_inertia: jax.Array  # (3, 3, 3) about the ring origin, ring axes (kg m^2)
+    cylinder_mass: jax.Array  # (18,) kg
+    cylinder_com: jax.Array  # (18,) distance of the cylinder's centre of mass from the base joint (m)
+    cylinder_inertia: jax.Array  # (18,) transverse inertia about its centre of mass (kg m^2)
+    piston_mass: jax.Array  # (18,) kg
+    piston_com: jax.Array  # (18,) distance of the piston's centre of mass from the top joint (m)
+    piston_inertia: jax.Array  # (18,) transverse inertia about its centre of mass (kg m^2)
+    home_lengths: jax.Array  # (18,) leg lengths at q = 0 (m)
+    stroke: jax.Array  # (18,) allowed |leg length - home length| (m)
+    max_force: jax.Array  # (18,) allowed |actuator force| (N)
+    gravity: jax.Array  # (3,) m/s^2, in {A}
+
+
+class Torso(NamedTuple):
+    """Per-ring diagonal mass-spring-damper of the torso, paper Eq. (26).
+
+    Rows are rings (T11 on ring B, T7 on ring C, T4 on ring D), columns the six
+    generalised coordinates of that ring [x, y, z, theta_x, theta_y, theta_z].
+    """
+
+    mass: jax.Array  # (3, 6) kg, kg m^2
+    damping: jax.Array  # (3, 6) N s/m, N m s/rad
+    stiffness: jax.Array  # (3, 6) N/m, N m/rad
+    rest_pose: jax.Array  # (18,) chi_e, the torso's unloaded pose in q coordinates
+
+
+class State(NamedTuple):
+    """Mechanical state of the brace."""
+
+    q: jax.Array  # (18,) generalised coordinates
+    qd: jax.Array  # (18,) their time derivatives
