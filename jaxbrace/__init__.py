@@ -50,6 +50,10 @@ from ._eom import total_energy as total_energy
 from ._torso import torso_energy as torso_energy
 from ._torso import torso_wrench as torso_wrench
 
+# Stability of the open loop
+from ._stability import linearize as linearize
+from ._stability import open_loop_growth_rate as open_loop_growth_rate
+
 # Simulation
 from ._integrate import INTEGRATORS as INTEGRATORS
 from ._integrate import rollout as rollout

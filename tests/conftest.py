@@ -1,0 +1,28 @@
+import jax
+import numpy as np
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+import jaxbrace as jb  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def brace():
+    return jb.load_config()
+
+
+@pytest.fixture(scope="session")
+def torso():
+    return jb.load_torso()
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20261213)
+
+
+def random_pose(rng, scale_mm=15.0, scale_rad=0.08):
+    """(18,) admissible pose: translations of ~scale_mm, rotations of ~scale_rad per ring."""
+    per_ring = np.concatenate([np.full(3, scale_mm * 1e-3), np.full(3, scale_rad)])
+    return rng.uniform(-1, 1, size=18) * np.tile(per_ring, 3)

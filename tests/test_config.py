@@ -1,0 +1,137 @@
+"""Malformed configs are rejected with a message naming the file, the field and the fix."""
+
+import re
+
+import pytest
+
+import jaxbrace as jb
+from jaxbrace._config import DEFAULT_BRACE, DEFAULT_SCENARIO, DEFAULT_TORSO
+
+BRACE_TEXT = DEFAULT_BRACE.read_text()
+TORSO_TEXT = DEFAULT_TORSO.read_text()
+SCENARIO_TEXT = DEFAULT_SCENARIO.read_text()
+
+B3_PRINTED = """b3 = [
+  [176.061, 179.597, 156.992, -180.513, -213.135, -208.14],
+  [411.752, 429.23, 454.616, 453.789, 428.366, 410.858],
+  [112.624, 79.261, -231.057, -236.103, 74.284, 107.311],
+]"""
+A3_PRINTED = """a3 = [
+  [41.964, 239.494, 228.633, -254.861, -269.628, -83.916],
+  [299.536, 334.648, 330.442, 322.564, 326.351, 297.72],
+  [168.756, -56.623, -111.194, -124.31, -70.448, 166.489],
+]"""
+
+
+def _sub(text, old, new):
+    assert old in text, old
+    return text.replace(old, new, 1)
+
+
+# (name, edit of the brace file, field expected in the message, words expected in the message)
+BRACE_CASES = [
+    ("unknown key", lambda t: _sub(t, "[rings]\n", "[rings]\ncolour = 3\n"), "[rings].colour", "unknown key"),
+    ("unknown section", lambda t: t + "\n[extras]\nx = 1\n", "[extras]", "unknown section"),
+    ("wrong shape", lambda t: _sub(t, "[22.549, 246.631, 244.36, -273.2, -271.249, -55.177]",
+                                   "[22.549, 246.631, 244.36, -273.2, -271.249]"), "[geometry].a1", "shape"),
+    ("negative ring mass", lambda t: _sub(t, "mass_kg = [2.128", "mass_kg = [-2.128"), "[rings].mass_kg", "> 0"),
+    ("zero piston mass", lambda t: _sub(t, "piston_mass_kg = [\n  [0.0024", "piston_mass_kg = [\n  [0.0"),
+     "[limbs].piston_mass_kg", "> 0"),
+    ("nan inertia", lambda t: _sub(t, "[0.0597, 0.0487, 0.0612]", "[nan, 0.0487, 0.0612]"),
+     "[rings].inertia_diag_kg_m2", "NaN"),
+    ("infinite gravity", lambda t: _sub(t, "[0.0, -9.81, 0.0]", "[0.0, -inf, 0.0]"),
+     "[environment].gravity_m_s2", "infinity"),
+    ("non-physical inertia", lambda t: _sub(t, "[0.0597, 0.0487, 0.0612]", "[0.0597, 0.0487, 0.5]"),
+     "[rings].inertia_diag_kg_m2", "triangle"),
+    ("unequal transverse inertia", lambda t: _sub(t, "[8.75e-8, 1.16087e-5, 1.16087e-5]",
+                                                  "[5.0e-6, 1.16087e-5, 1.3e-5]"),
+     "[limbs].cylinder_inertia_diag_kg_m2", "transverse"),
+    ("missing field", lambda t: re.sub(r"cylinder_com_mm = \[.*?\n\]\n", "", t, flags=re.S),
+     "[limbs].cylinder_com_mm", "missing"),
+    ("bad units", lambda t: _sub(t, 'units = "mm"', 'units = "inch"'), "[geometry].units", "expected one of"),
+    ("zero-length leg", lambda t: _sub(t, A3_PRINTED, A3_PRINTED.replace("a3 =", "a3 =").replace(
+        "[41.964, 239.494", "[176.061, 239.494").replace("[299.536,", "[411.752,").replace(
+        "[168.756,", "[112.624,")), "[geometry].a3/b3", "leg 1 has length"),
+    ("collinear joints", lambda t: _sub(t, B3_PRINTED, """b3 = [
+  [0.0, 10.0, 20.0, 30.0, 40.0, 50.0],
+  [411.752, 411.752, 411.752, 411.752, 411.752, 411.752],
+  [0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+]"""), "[geometry].b3", "collinear"),
+    ("parallel legs (singular platform)", lambda t: _sub(t, B3_PRINTED, """b3 = [
+  [41.964, 239.494, 228.633, -254.861, -269.628, -83.916],
+  [479.536, 514.648, 510.442, 502.564, 506.351, 477.72],
+  [168.756, -56.623, -111.194, -124.31, -70.448, 166.489],
+]"""), "[geometry].a3/b3", "condition number"),
+    ("stroke longer than a leg", lambda t: _sub(t, "stroke_mm = 50.0", "stroke_mm = 500.0"),
+     "[actuators].stroke_mm", "zero-length"),
+    ("text where numbers belong", lambda t: _sub(t, "max_force_n = 500.0", 'max_force_n = "lots"'),
+     "[actuators].max_force_n", "expected numbers"),
+    ("not TOML", lambda t: t + "\nthis is = = not toml\n", "", "not valid TOML"),
+]
+
+
+@pytest.mark.parametrize("case", BRACE_CASES, ids=[c[0] for c in BRACE_CASES])
+def test_malformed_brace_configs_are_rejected(case, tmp_path):
+    _, edit, field, words = case
+    path = tmp_path / "brace.toml"
+    path.write_text(edit(BRACE_TEXT))
+    with pytest.raises(jb.ConfigError) as err:
+        jb.load_config(path)
+    message = str(err.value)
+    assert str(path) in message
+    assert field in message
+    assert words in message
+
+
+TORSO_CASES = [
+    ("negative stiffness", lambda t: _sub(t, "[2758.34, 2758.34, 2758.34, 31.03", "[-2758.34, 2758.34, 2758.34, 31.03"),
+     "[torso].stiffness", ">= 0"),
+    ("wrong shape", lambda t: _sub(t, "  [0.5, 0.5, 0.5, 0.005625, 0.01125, 0.005625],\n", ""), "[torso].mass", "shape"),
+    ("unknown key", lambda t: t + "\nstiffnes = 1.0\n", "[torso].stiffnes", "unknown key"),
+]
+
+
+@pytest.mark.parametrize("case", TORSO_CASES, ids=[c[0] for c in TORSO_CASES])
+def test_malformed_torso_configs_are_rejected(case, tmp_path):
+    _, edit, field, words = case
+    path = tmp_path / "torso.toml"
+    path.write_text(edit(TORSO_TEXT))
+    with pytest.raises(jb.ConfigError) as err:
+        jb.load_torso(path)
+    assert str(path) in str(err.value) and field in str(err.value) and words in str(err.value)
+
+
+SCENARIO_CASES = [
+    ("negative dt", lambda t: _sub(t, "dt_s = 0.001", "dt_s = -0.001"), "[simulation].dt_s", "> 0"),
+    ("fractional step count", lambda t: _sub(t, "duration_s = 4.0", "duration_s = 4.0005"),
+     "[simulation].duration_s", "whole number"),
+    ("unknown integrator", lambda t: _sub(t, 'integrator = "rk4"', 'integrator = "leapfrog"'),
+     "[simulation].integrator", "expected one of"),
+    ("move longer than the run", lambda t: _sub(t, "move_duration_s = 2.0", "move_duration_s = 9.0"),
+     "[trajectory].move_duration_s", "exceeds"),
+]
+
+
+@pytest.mark.parametrize("case", SCENARIO_CASES, ids=[c[0] for c in SCENARIO_CASES])
+def test_malformed_scenario_configs_are_rejected(case, tmp_path):
+    _, edit, field, words = case
+    path = tmp_path / "scenario.toml"
+    path.write_text(edit(SCENARIO_TEXT))
+    with pytest.raises(jb.ConfigError) as err:
+        jb.load_scenario_dict(path)
+    assert str(path) in str(err.value) and field in str(err.value) and words in str(err.value)
+
+
+def test_missing_file_is_named(tmp_path):
+    path = tmp_path / "nowhere.toml"
+    with pytest.raises(jb.ConfigError, match="file not found"):
+        jb.load_config(path)
+
+
+def test_default_configs_load():
+    brace = jb.load_config()
+    assert brace.ring_mass.shape == (3,) and brace.home_lengths.shape == (18,)
+    torso = jb.load_torso()
+    assert float(torso.stiffness[0, 0]) == 2758.34
+    _, _, scenario = jb.load_scenario_dict()
+    assert scenario["n_steps"] == 4000
