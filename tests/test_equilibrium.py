@@ -40,11 +40,11 @@ def test_hold_forces_balance_gravity_and_torso(brace, torso):
 def test_hold_is_unstable_open_loop_with_the_default_torso(brace, torso):
     q = _target()
     growth = float(jb.open_loop_growth_rate(brace, torso, q, _hold(brace, torso, q)))
-    assert 5.0 < growth < 50.0, growth  # ~18.8 1/s: an error doubles every ~37 ms
+    assert 5.0 < growth < 50.0, growth  # 10.0 1/s: an error doubles every ~70 ms
 
 
 def test_hold_forces_keep_the_pose_when_started_there(brace, torso):
-    # Round-off grows at ~18.8 1/s: from 1e-16 it stays below 1e-9 m for the first 0.6 s.
+    # Round-off grows at ~10 1/s: from 1e-16 it stays below 1e-9 m for the first 0.6 s.
     q = _target()
     tau = _hold(brace, torso, q)
     states = jb.rollout(brace, torso, jb.State(q, jnp.zeros(18)), jnp.tile(tau, (N_STEPS, 1)), DT, "rk4")
