@@ -54,6 +54,37 @@ from ._torso import torso_wrench as torso_wrench
 from ._stability import linearize as linearize
 from ._stability import open_loop_growth_rate as open_loop_growth_rate
 
+# Controllers and the closed loop
+from ._control import CONTROLLERS as CONTROLLERS
+from ._control import X_INDICES as X_INDICES
+from ._control import AdmittanceState as AdmittanceState
+from ._control import ControllerParams as ControllerParams
+from ._control import admittance_step as admittance_step
+from ._control import idc_generalized_force as idc_generalized_force
+from ._control import npic_desired_force as npic_desired_force
+from ._eom import DynamicsTerms as DynamicsTerms
+from ._eom import dynamics_terms as dynamics_terms
+from ._eom import forward_dynamics_from_terms as forward_dynamics_from_terms
+from ._loading import load_controller as load_controller
+from ._loading import load_params as load_params
+from ._loading import load_scenario as load_scenario
+from ._metrics import CONTACT_AREA_M2 as CONTACT_AREA_M2
+from ._metrics import Metrics as Metrics
+from ._metrics import compute_metrics as compute_metrics
+from ._rls import RLSParams as RLSParams
+from ._rls import RLSState as RLSState
+from ._rls import rls_init as rls_init
+from ._rls import rls_update as rls_update
+from ._simulate import STATUS_DIVERGED as STATUS_DIVERGED
+from ._simulate import STATUS_LIMIT as STATUS_LIMIT
+from ._simulate import STATUS_NAMES as STATUS_NAMES
+from ._simulate import STATUS_OK as STATUS_OK
+from ._simulate import Scenario as Scenario
+from ._simulate import SimParams as SimParams
+from ._simulate import Trajectory as Trajectory
+from ._simulate import simulate as simulate
+from ._simulate import simulate_trajectory as simulate_trajectory
+
 # Simulation
 from ._integrate import INTEGRATORS as INTEGRATORS
 from ._integrate import rollout as rollout

@@ -248,3 +248,54 @@ def load_scenario_dict(path=None, extra_sections=()):
         move_duration=t_move,
     )
     return path, data, scenario
+
+
+DEFAULT_CONTROLLER = CONFIG_DIR / "controller.toml"
+
+
+def load_controller_dict(path=None):
+    """Read and validate a controller config; returns a dict of numpy arrays and options."""
+    path, data = _read_toml(DEFAULT_CONTROLLER if path is None else path)
+    _check_sections(path, data, ["impedance", "idc", "npic", "gain_sets", "rls",
+                                 "force_tracking", "measurement"])
+    imp = _Reader(path, data, "impedance")
+    out = dict(
+        desired_mass=imp.array("mass_kg", (3,), positive=True),
+        desired_damping=imp.array("damping_ns_per_m", (3,), positive=True),
+        desired_stiffness=imp.array("stiffness_n_per_m", (3,), positive=True),
+    )
+    imp.done()
+    idc = _Reader(path, data, "idc")
+    kp_t, kd_t = idc.number("kp_translational", positive=True), idc.number("kd_translational", positive=True)
+    kp_r, kd_r = idc.number("kp_rotational", positive=True), idc.number("kd_rotational", positive=True)
+    idc.done()
+    per_ring_kp = np.array([kp_t] * 3 + [kp_r] * 3)
+    per_ring_kd = np.array([kd_t] * 3 + [kd_r] * 3)
+    out.update(idc_kp=np.tile(per_ring_kp, 3), idc_kd=np.tile(per_ring_kd, 3))
+    npic = _Reader(path, data, "npic")
+    out.update(k1=npic.array("k1", (3,)), k2=npic.array("k2", (3,)), k3=npic.array("k3", (3,)))
+    npic.done()
+    gs = _Reader(path, data, "gain_sets")
+    gain_sets = {name: gs.array(name, (3,)) for name in gs.table}
+    gs.done()
+    rls = _Reader(path, data, "rls")
+    forgetting = rls.number("forgetting", positive=True, maximum=1.0)
+    theta0 = rls.array("theta0", (3,))
+    cov0 = rls.array("covariance0", (3,), positive=True)
+    factor = rls.number("covariance_max_factor", positive=True)
+    accel = rls.string("acceleration_source", ["model", "difference"])
+    rls.done()
+    if factor < 1.0:
+        rls.fail("covariance_max_factor", "must be >= 1 (the bound cannot be below P(0))")
+    out.update(rls_forgetting=forgetting, rls_theta0=np.tile(theta0, (3, 1)),
+               rls_covariance0=np.tile(cov0, (3, 1)),
+               rls_covariance_max_trace=np.full(3, factor * cov0.sum()))
+    ft = _Reader(path, data, "force_tracking")
+    out.update(force_reference=ft.array("reference_force_n", (3,)))
+    ft.done()
+    meas = _Reader(path, data, "measurement")
+    out.update(noise_std=meas.number("noise_std_n", nonnegative=True),
+               filter_cutoff_hz=meas.number("filter_cutoff_hz", nonnegative=True))
+    seed = meas.number("seed", nonnegative=True)
+    meas.done()
+    return dict(path=path, params=out, gain_sets=gain_sets, acceleration_source=accel, seed=int(seed))

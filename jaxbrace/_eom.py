@@ -6,6 +6,8 @@ with F_e from the torso model (its mass term moves to the left-hand side) and
 F_d an optional generalised disturbance.
 """
 
+from typing import NamedTuple
+
 import jax.numpy as jnp
 
 from ._dynamics import coriolis_forces, gravity_forces, kinetic_energy, mass_matrix, potential_energy
@@ -18,18 +20,35 @@ def _torso_free_wrench(torso: Torso, q, qd):
     return torso_wrench(torso, q, qd, jnp.zeros_like(q))
 
 
-def forward_dynamics(brace: Brace, torso: Torso, q, qd, tau, disturbance=None):
-    """(18,) qdd given pose q (18,), velocity qd (18,) and actuator forces tau (18,) in N."""
-    mass = mass_matrix(brace, q) + jnp.diag(torso.mass.reshape(-1))
-    rhs = (
-        jacobian(brace, q).T @ tau
-        - coriolis_forces(brace, q, qd)
-        - gravity_forces(brace, q)
-        - _torso_free_wrench(torso, q, qd)
+class DynamicsTerms(NamedTuple):
+    """The state-dependent terms of Eq. (1), computed once and shared by controller and plant."""
+
+    mass: jnp.ndarray  # (18, 18) M(q) of the brace
+    bias: jnp.ndarray  # (18,) C(q, qd) qd + G(q)
+    jacobian: jnp.ndarray  # (18, 18) d leg_lengths / dq
+
+
+def dynamics_terms(brace: Brace, q, qd) -> DynamicsTerms:
+    return DynamicsTerms(
+        mass=mass_matrix(brace, q),
+        bias=coriolis_forces(brace, q, qd) + gravity_forces(brace, q),
+        jacobian=jacobian(brace, q),
     )
+
+
+def forward_dynamics_from_terms(terms: DynamicsTerms, torso: Torso, q, qd, tau, disturbance=None):
+    """(18,) qdd from precomputed terms; see forward_dynamics."""
+    mass = terms.mass + jnp.diag(torso.mass.reshape(-1))
+    rhs = terms.jacobian.T @ tau - terms.bias - _torso_free_wrench(torso, q, qd)
     if disturbance is not None:
         rhs = rhs - disturbance
     return jnp.linalg.solve(mass, rhs)
+
+
+def forward_dynamics(brace: Brace, torso: Torso, q, qd, tau, disturbance=None):
+    """(18,) qdd given pose q (18,), velocity qd (18,) and actuator forces tau (18,) in N."""
+    terms = dynamics_terms(brace, q, qd)
+    return forward_dynamics_from_terms(terms, torso, q, qd, tau, disturbance)
 
 
 def generalized_inverse_dynamics(brace: Brace, torso: Torso, q, qd, qdd, disturbance=None):
