@@ -76,6 +76,7 @@ class Scenario(NamedTuple):
     acceleration_source: str = "model"
     seed: int = 0
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
+    initial_offset: tuple = (0.0,) * 18  # (18,) start at q = offset (at rest) instead of home
 
 
 class LoopState(NamedTuple):
@@ -109,16 +110,16 @@ def _check_scenario(scenario: Scenario):
     if scenario.acceleration_source not in ACCELERATION_SOURCES:
         raise ValueError(f"scenario.acceleration_source: {scenario.acceleration_source!r} "
                          f"is not one of {ACCELERATION_SOURCES}")
-    if len(scenario.displacement) != 18:
-        raise ValueError("scenario.displacement: expected 18 values")
+    if len(scenario.displacement) != 18 or len(scenario.initial_offset) != 18:
+        raise ValueError("scenario.displacement and scenario.initial_offset: expected 18 values")
     if not (scenario.n_steps > 0 and scenario.dt > 0 and scenario.move_duration > 0):
         raise ValueError("scenario: n_steps, dt and move_duration must be positive")
 
 
-def initial_state(params: SimParams) -> LoopState:
+def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
     zeros18 = jnp.zeros(18)
     return LoopState(
-        mech=State(zeros18, zeros18),
+        mech=State(jnp.asarray(scenario.initial_offset, dtype=jnp.float64), zeros18),
         qdd_prev=zeros18,
         e_dot_prev=jnp.zeros(3),
         force_filtered=torso_wrench(params.torso, zeros18, zeros18, zeros18),
@@ -223,7 +224,7 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
     _check_scenario(scenario)
     _, traj = jax.lax.scan(
-        lambda c, k: _period(params, scenario, c, k), initial_state(params), jnp.arange(scenario.n_steps)
+        lambda c, k: _period(params, scenario, c, k), initial_state(params, scenario), jnp.arange(scenario.n_steps)
     )
     return traj
 

@@ -7,6 +7,7 @@ from ._eom import forward_dynamics
 from ._types import Brace, Torso
 
 
+@jax.jit
 def linearize(brace: Brace, torso: Torso, q, qd, tau):
     """(36, 36) state matrix A of d[q, qd]/dt ~ A [dq, dqd] with actuator forces tau held fixed."""
 
@@ -19,6 +20,7 @@ def linearize(brace: Brace, torso: Torso, q, qd, tau):
     return jnp.concatenate([top, jnp.concatenate([dq, dv], axis=1)], axis=0)
 
 
+@jax.jit
 def open_loop_growth_rate(brace: Brace, torso: Torso, q, tau):
     """Largest real part (1/s) of the eigenvalues of `linearize` at rest: > 0 means unstable."""
     a = linearize(brace, torso, q, jnp.zeros_like(q), tau)

@@ -41,6 +41,27 @@ def test_jit_vmap_grad_and_no_retrace(name, brace, torso, rng):
     # the vmapped result equals the per-sample one
     np.testing.assert_allclose(out[1], fn(brace, torso, qs[1], qds[1]), rtol=1e-12, atol=1e-12)
 
+
+
+# Reverse-mode compiles of the dynamics take 20-50 s each on 2 cores: the default suite
+# differentiates the cheap functions and forward_dynamics; the rest run with -m slow.
+SLOW_GRADS = {"inverse_dynamics", "step", "coriolis_forces"}
+
+
+def _check_grad_finite(name, brace, torso, rng):
+    fn, _ = FUNCTIONS[name]
     grad = jax.jit(jax.grad(lambda q, qd: jnp.sum(fn(brace, torso, q, qd) ** 2), argnums=(0, 1)))
-    g = grad(qs[0], qds[0])
+    g = grad(jnp.asarray(random_pose(rng)), jnp.asarray(rng.normal(size=18) * 0.1))
     assert all(np.all(np.isfinite(x)) for x in g)
+    assert any(np.abs(x).max() > 0 for x in g)
+
+
+@pytest.mark.parametrize("name", sorted(set(FUNCTIONS) - SLOW_GRADS))
+def test_grad_is_finite(name, brace, torso, rng):
+    _check_grad_finite(name, brace, torso, rng)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(SLOW_GRADS))
+def test_grad_is_finite_slow(name, brace, torso, rng):
+    _check_grad_finite(name, brace, torso, rng)

@@ -1,0 +1,118 @@
+"""Closed-loop behaviour of IDC, PIC and NPIC on the full 18-DOF model."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+
+# One short scenario for every test here: compiled once per controller kind.
+BASE = jb.Scenario(n_steps=2000, dt=1e-3, integrator="semi_implicit_euler", move_duration=0.5)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jb.load_params()
+
+
+def _with_gains(params, k):
+    k = jnp.broadcast_to(jnp.asarray(k, dtype=jnp.float64), (3,))
+    return params._replace(controller=params.controller._replace(k1=k, k2=k, k3=k))
+
+
+def test_pic_steady_state_matches_closed_form_under_vmap_over_stiffness(params):
+    """Stiff inner loop: K_d e = F_e = K_T x, so x / x_d = K_d / (K_d + K_T) at steady state."""
+    stiffness = jnp.array([2000.0, 2758.34, 3500.0])
+
+    def run(k_t):
+        torso = params.torso._replace(stiffness=params.torso.stiffness.at[:, 0].set(k_t))
+        traj, metrics = jb.simulate(params._replace(torso=torso), BASE._replace(controller="pic"))
+        return traj.x[-1], metrics.status
+
+    x_final, status = jax.jit(jax.vmap(run))(stiffness)
+    assert x_final.shape == (3, 3) and status.shape == (3,)
+    assert np.all(np.asarray(status) == jb.STATUS_OK)
+    k_d = float(params.controller.desired_stiffness[0])
+    expected = -0.012 * k_d / (k_d + np.asarray(stiffness))
+    np.testing.assert_allclose(np.asarray(x_final), np.tile(expected[:, None], (1, 3)), rtol=2e-3)
+
+
+def test_npic_with_zero_gains_is_pic(params):
+    pic, m_pic = jb.simulate(params, BASE._replace(controller="pic"))
+    npic, m_npic = jb.simulate(_with_gains(params, 0.0), BASE._replace(controller="npic"))
+    np.testing.assert_allclose(npic.x, pic.x, rtol=0, atol=1e-15)
+    # same arithmetic up to the order of a few floating-point additions
+    np.testing.assert_allclose(npic.theta_hat, pic.theta_hat, rtol=1e-10, atol=1e-9)
+    np.testing.assert_allclose(m_npic.position_mpe, m_pic.position_mpe, rtol=1e-13)
+
+
+def test_pic_estimates_converge_to_the_desired_impedance(params):
+    _, m = jb.simulate(params, BASE._replace(controller="pic"))
+    # With a stiff inner loop x ~ x_v, so the measured force obeys the desired impedance.
+    np.testing.assert_allclose(m.stiffness_final, params.controller.desired_stiffness, rtol=1e-3)
+    np.testing.assert_allclose(m.damping_final, params.controller.desired_damping, rtol=1e-2)
+
+
+def test_idc_error_follows_the_dynamics_its_gains_imply(params):
+    """e'' + K_d e' + K_p e = 0 from a 2 mm offset of ring B in x (K_p = 1000, K_d = 10)."""
+    offset = np.zeros(18)
+    offset[0] = 0.002
+    scenario = BASE._replace(controller="idc", displacement=(0.0,) * 18,
+                             initial_offset=tuple(offset), n_steps=1000)
+    traj, m = jb.simulate(params, scenario)
+    t = np.asarray(traj.t)
+    kp, kd = 1000.0, 10.0
+    sigma, wd = kd / 2, np.sqrt(kp - kd**2 / 4)
+    expected = 0.002 * np.exp(-sigma * t) * (np.cos(wd * t) + sigma / wd * np.sin(wd * t))
+    x = np.asarray(traj.x)[:, 0]
+    # semi-implicit Euler at 1 kHz on a 31 rad/s mode: a few percent of the offset
+    assert np.abs(x - expected).max() < 0.05 * 0.002
+    assert np.abs(x[-1]) < 5e-5  # decayed by e^-5 after 1 s
+    # the other rings, never disturbed, stay put
+    assert np.abs(np.asarray(traj.x)[:, 1:]).max() < 1e-5
+
+
+def test_idc_tracks_the_cubic_with_an_exact_model(params):
+    _, m = jb.simulate(params, BASE._replace(controller="idc"))
+    assert np.all(np.asarray(m.position_mpe) < 0.05)
+    assert int(m.status) == jb.STATUS_OK
+
+
+def test_diverging_run_is_reported_and_stays_finite(params):
+    _, m = jb.simulate(_with_gains(params, 400.0), BASE._replace(controller="npic"))
+    assert int(m.status) == jb.STATUS_DIVERGED
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in m)
+
+
+def test_actuator_force_limit_is_reported(params):
+    brace = params.brace._replace(max_force=jnp.full(18, 5.0))
+    _, m = jb.simulate(params._replace(brace=brace), BASE._replace(controller="pic"))
+    assert int(m.status) == jb.STATUS_LIMIT
+
+
+def test_force_tracking_removes_the_steady_state_position_error(params):
+    _, m = jb.simulate(params, BASE._replace(controller="pic_force"))
+    np.testing.assert_allclose(m.final_force, 33.1, rtol=2e-3)
+    assert np.all(np.asarray(m.position_final_error_pct) < 0.5)
+
+
+def test_gradient_wrt_npic_gains_matches_central_differences(params):
+    scenario = BASE._replace(controller="npic")
+
+    def loss(k):
+        p = params._replace(controller=params.controller._replace(k1=k, k2=k, k3=k))
+        _, m = jb.simulate(p, scenario)
+        return jnp.mean(m.position_mpe) + jnp.mean(m.damping_mpe) + jnp.mean(m.stiffness_mpe)
+
+    k0 = jnp.array([-0.6, -0.3, -0.2])
+    grad = np.asarray(jax.jit(jax.grad(loss))(k0))
+    h = 1e-4
+    fd = np.array([(loss(k0.at[i].add(h)) - loss(k0.at[i].add(-h))) / (2 * h) for i in range(3)])
+    assert np.abs(grad).max() > 1e-3
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
+
+
+def test_bad_scenario_is_rejected(params):
+    with pytest.raises(ValueError, match="controller"):
+        jb.simulate(params, BASE._replace(controller="fic"))
