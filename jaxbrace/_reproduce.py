@@ -1,0 +1,300 @@
+"""`jaxbrace reproduce`: the paper's Sections 4.2-4.3 on the analytical model.
+
+Writes to results/reproduction/ (tables, figures) and results/REPRODUCTION.md.
+PIC is run as NPIC with K1 = K2 = K3 = 0, which is the same controller (tested in
+tests/test_closed_loop.py) and shares one compiled rollout with both gain sets.
+"""
+
+import csv
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._control import X_INDICES
+from ._eom import dynamics_terms
+from ._loading import load_controller, load_params, load_scenario
+from ._simulate import STATUS_NAMES, simulate
+
+RINGS = ("B (T11)", "C (T7)", "D (T4)")
+SGP = ("SGP1", "SGP2", "SGP3")
+# Table 5 of the paper (mean % errors: position, mass, damping, stiffness), transcribed.
+PAPER_TABLE5 = {
+    ("SGP1", "NPIC", "set1"): (3.2797, 54.7941, 0.0022, 4.7527e-05),
+    ("SGP1", "NPIC", "set2"): (43.552, 0.6497, 0.0011, 2.8729e-04),
+    ("SGP1", "PIC", "set1"): (16.9347, 40.5035, 0.0028, 3.6093e-04),
+    ("SGP1", "PIC", "set2"): (18.9381, 46.4494, 0.0019, 4.2008e-04),
+    ("SGP2", "NPIC", "set1"): (1.295, 71.3858, 0.0016, 2.3732e-05),
+    ("SGP2", "NPIC", "set2"): (30.1641, 0.691, 0.0011, 2.9662e-04),
+    ("SGP2", "PIC", "set1"): (11.4851, 62.4788, 0.0027, 3.0816e-04),
+    ("SGP2", "PIC", "set2"): (12.9959, 70.5545, 0.0018, 3.5578e-04),
+    ("SGP3", "NPIC", "set1"): (0.8755, 76.5902, 0.0013, 1.5738e-05),
+    ("SGP3", "NPIC", "set2"): (27.7505, 0.9789, 0.0013, 3.2237e-04),
+    ("SGP3", "PIC", "set1"): (10.5578, 69.9322, 0.0026, 2.6828e-04),
+    ("SGP3", "PIC", "set2"): (11.9646, 78.3021, 0.0017, 3.0824e-04),
+}
+PAPER_TABLE4 = (2829.0, 2860.0, 2645.0)
+IN_VIVO = (2758.34, 361.22)
+
+
+def _with_gains(params, k):
+    k = jnp.broadcast_to(jnp.asarray(k, dtype=jnp.float64), (3,))
+    return params._replace(controller=params.controller._replace(k1=k, k2=k, k3=k))
+
+
+def _np(tree):
+    return jax.tree.map(np.asarray, tree)
+
+
+def run_table5(params, gain_sets, scenario):
+    """PIC, NPIC set 1, NPIC set 2 on the default configs: trajectories and metrics."""
+    runs = {}
+    for name, k in [("PIC", 0.0), ("NPIC set1", gain_sets["set1"]), ("NPIC set2", gain_sets["set2"])]:
+        traj, metrics = simulate(_with_gains(params, k), scenario)
+        runs[name] = (_np(traj), _np(metrics))
+    return runs
+
+
+def run_table4(params, scenario):
+    """Section 4.2: stiffness per ring from Eq. (40) on an IDC-tracked -12 mm cubic.
+
+    The interaction wrench is rebuilt from the recorded motion and actuator forces,
+    F_e = J^T tau - M qdd - C qd - G, then F_x is fitted against the displacement.
+    """
+    sc = scenario._replace(controller="idc", record_full=True)
+    traj, _ = simulate(params, sc)
+    q, qd, qdd, tau = traj.full
+
+    @jax.jit
+    def interaction(q, qd, qdd, tau):
+        terms = dynamics_terms(params.brace, q, qd)
+        return terms.jacobian.T @ tau - terms.mass @ qdd - terms.bias
+
+    wrench = np.asarray(jax.vmap(interaction)(q, qd, qdd, tau))
+    x = np.asarray(q)[:, list(X_INDICES)]
+    fx = wrench[:, list(X_INDICES)]
+    rows = []
+    for r in range(3):
+        a = np.stack([x[:, r], np.ones_like(x[:, r])], axis=1)
+        coef, res, *_ = np.linalg.lstsq(a, fx[:, r], rcond=None)
+        dof = len(x) - 2
+        sigma2 = float(res[0]) / dof if res.size else 0.0
+        cov = sigma2 * np.linalg.inv(a.T @ a)
+        rows.append(dict(ring=SGP[r], stiffness_n_per_m=float(coef[0]),
+                         stderr_n_per_m=float(np.sqrt(cov[0, 0])), intercept_n=float(coef[1]),
+                         through_origin_n_per_m=float(x[:, r] @ fx[:, r] / (x[:, r] @ x[:, r]))))
+    return rows, dict(x=x, fx=fx, t=np.asarray(traj.t))
+
+
+def run_sensitivity(params, gain_sets, scenario, log):
+    """Each unstated parameter varied alone; returns a list of result rows."""
+    ctrl = params.controller
+    desired = jnp.stack([ctrl.desired_mass, ctrl.desired_damping, ctrl.desired_stiffness], -1)
+    variants = [("baseline", "-", params, scenario)]
+    variants.append(("integrator", "rk4", params, scenario._replace(integrator="rk4")))
+    variants.append(("RLS theta(0)", "desired [50, 500, 3500]",
+                     params._replace(controller=ctrl._replace(rls=ctrl.rls._replace(theta0=desired))), scenario))
+    frozen = ctrl.rls._replace(theta0=desired, covariance0=ctrl.rls.covariance0 * 1e-8,
+                               covariance_max_trace=ctrl.rls.covariance_max_trace * 1e-8)
+    variants.append(("RLS theta(0) and P(0)", "desired, P(0) x1e-8 (estimator frozen)",
+                     params._replace(controller=ctrl._replace(rls=frozen)), scenario))
+    for f in (1e-2, 1e2):
+        rls = ctrl.rls._replace(covariance0=ctrl.rls.covariance0 * f,
+                                covariance_max_trace=ctrl.rls.covariance_max_trace * f)
+        variants.append(("RLS P(0)", f"x{f:g}", params._replace(controller=ctrl._replace(rls=rls)), scenario))
+    for lam in (0.99, 1.0):
+        rls = ctrl.rls._replace(forgetting=jnp.asarray(lam))
+        variants.append(("RLS lambda", f"{lam:g}", params._replace(controller=ctrl._replace(rls=rls)), scenario))
+    for m in (0.0, 2.0):
+        torso = params.torso._replace(mass=params.torso.mass.at[:, :3].set(m))
+        variants.append(("torso mass M_T", f"{m:g} kg", params._replace(torso=torso), scenario))
+    for d in (1.0, 3.0):
+        variants.append(("move duration", f"{d:g} s", params, scenario._replace(move_duration=d)))
+    variants.append(("e'' source", "difference", params, scenario._replace(acceleration_source="difference")))
+    rows = []
+    for group, value, p, sc in variants:
+        log(f"  sensitivity: {group} = {value}")
+        for name, k in [("PIC", 0.0), ("NPIC set1", gain_sets["set1"]), ("NPIC set2", gain_sets["set2"])]:
+            _, m = simulate(_with_gains(p, k), sc)
+            m = _np(m)
+            rows.append(dict(parameter=group, value=value, controller=name,
+                             status=STATUS_NAMES[int(m.status)],
+                             position_mpe=float(m.position_mpe.mean()),
+                             position_final_error_pct=float(m.position_final_error_pct.mean()),
+                             mass_mpe=float(m.mass_mpe.mean()), damping_mpe=float(m.damping_mpe.mean()),
+                             stiffness_mpe=float(m.stiffness_mpe.mean())))
+    return rows
+
+
+def run_variants(params, scenario):
+    """What does move the steady-state position: K_d and force tracking, with their force cost."""
+    rows = []
+    for k_d in (3500.0, 10000.0, 35000.0, 100000.0):
+        c = params.controller._replace(desired_stiffness=jnp.full(3, k_d))
+        _, m = simulate(_with_gains(params._replace(controller=c), 0.0), scenario)
+        m = _np(m)
+        rows.append(dict(variant=f"PIC, K_d = {k_d:g} N/m", status=STATUS_NAMES[int(m.status)],
+                         position_final_error_pct=float(m.position_final_error_pct.mean()),
+                         position_mpe=float(m.position_mpe.mean()),
+                         final_force_n=float(m.final_force.mean()),
+                         final_pressure_kpa=float(m.final_pressure_kpa.mean())))
+    _, m = simulate(params, scenario._replace(controller="pic_force"))
+    m = _np(m)
+    rows.append(dict(variant="PIC with force tracking, F_ref = -33.1 N", status=STATUS_NAMES[int(m.status)],
+                     position_final_error_pct=float(m.position_final_error_pct.mean()),
+                     position_mpe=float(m.position_mpe.mean()),
+                     final_force_n=float(m.final_force.mean()),
+                     final_pressure_kpa=float(m.final_pressure_kpa.mean())))
+    return rows
+
+
+def _plot_positions(runs, names, title, path):
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2), sharey=True)
+    for r, ax in enumerate(axes):
+        traj = runs[names[0]][0]
+        ax.plot(traj.t, 1e3 * traj.x_desired[:, r], "k--", lw=1.2, label="desired")
+        for name in names:
+            tr, m = runs[name]
+            label = name if int(m.status) == 0 else f"{name} ({STATUS_NAMES[int(m.status)]})"
+            ax.plot(tr.t, 1e3 * tr.x[:, r], label=label)
+        ax.set_title(f"ring {RINGS[r]}")
+        ax.set_xlabel("time (s)")
+        ax.set_ylim(-14, 2)
+    axes[0].set_ylabel("x position (mm)")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _plot_estimates(runs, names, ring, desired, title, path):
+    import matplotlib.pyplot as plt
+
+    labels = ("M^ (kg)", "C^ (N s/m)", "K^ (N/m)")
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3.2))
+    for i, ax in enumerate(axes):
+        t = runs[names[0]][0].t
+        ax.axhline(desired[i], color="k", ls="--", lw=1.2, label="desired")
+        for name in names:
+            tr, m = runs[name]
+            label = name if int(m.status) == 0 else f"{name} ({STATUS_NAMES[int(m.status)]})"
+            ax.plot(t, tr.theta_hat[:, ring, i], label=label)
+        ax.set_ylabel(labels[i])
+        ax.set_xlabel("time (s)")
+        lo, hi = -0.5 * desired[i], 2.0 * desired[i]
+        ax.set_ylim(lo, hi)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _plot_table4(data, rows, path):
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for r in range(3):
+        ax.plot(-1e3 * data["x"][:, r], -data["fx"][:, r], lw=1,
+                label=f"{SGP[r]}: {rows[r]['stiffness_n_per_m']:.0f} N/m")
+    xs = np.linspace(0, 12, 10)
+    ax.plot(xs, IN_VIVO[0] * xs * 1e-3, "k--", lw=1, label="in vivo 2758 N/m")
+    ax.set_xlabel("ring displacement -x (mm)")
+    ax.set_ylabel("interaction force -F_x (N), Eq. (40)")
+    ax.legend(fontsize=7)
+    ax.set_title("Section 4.2: force vs displacement, analytical model", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def _write_csv(path, rows):
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+
+
+def run_reproduce(out_root="results", log=print):
+    """Run everything and write the files; returns a dict of the headline numbers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    start = time.time()
+    out_root = Path(out_root)
+    out = out_root / "reproduction"
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = load_scenario(controller="npic")
+    params = load_params(dt=scenario.dt)
+    _, gain_sets, _ = load_controller(dt=scenario.dt)
+
+    log(f"[1/5] Table 5 runs: PIC, NPIC set 1, NPIC set 2 ({scenario.n_steps} steps, {scenario.integrator})")
+    runs = run_table5(params, gain_sets, scenario)
+    table5 = []
+    for r in range(3):
+        for name, ctrl_name, sets in [("PIC", "PIC", ("set1", "set2")), ("NPIC set1", "NPIC", ("set1",)),
+                                      ("NPIC set2", "NPIC", ("set2",))]:
+            m = runs[name][1]
+            for gs in sets:
+                paper = PAPER_TABLE5[(SGP[r], ctrl_name, gs)]
+                table5.append(dict(
+                    ring=SGP[r], controller=ctrl_name, gain_set=gs,
+                    position_mpe=float(m.position_mpe[r]), mass_mpe=float(m.mass_mpe[r]),
+                    damping_mpe=float(m.damping_mpe[r]), stiffness_mpe=float(m.stiffness_mpe[r]),
+                    position_final_error_pct=float(m.position_final_error_pct[r]),
+                    status=STATUS_NAMES[int(m.status)],
+                    paper_position_mpe=paper[0], paper_mass_mpe=paper[1],
+                    paper_damping_mpe=paper[2], paper_stiffness_mpe=paper[3],
+                ))
+    table5_columns = ["ring", "controller", "gain_set", "position_mpe", "mass_mpe", "damping_mpe",
+                      "stiffness_mpe", "position_final_error_pct"]
+    _write_csv(out / "table5.csv", [{k: r[k] for k in table5_columns} for r in table5])
+    _write_csv(out / "table5_vs_paper.csv", table5)
+
+    log("[2/5] Table 4: stiffness from Eq. (40) on an IDC-tracked cubic")
+    table4, t4data = run_table4(params, scenario)
+    _write_csv(out / "table4.csv", [dict(ring=r["ring"], stiffness_n_per_m=r["stiffness_n_per_m"])
+                                    for r in table4])
+    _write_csv(out / "table4_vs_paper.csv", [dict(r, paper_n_per_m=p) for r, p in zip(table4, PAPER_TABLE4)])
+
+    log("[3/5] figures 7-14")
+    _plot_positions(runs, ["PIC", "NPIC set1"], "Fig. 7 analogue: x position, gain set 1", out / "fig07_position_set1.png")
+    _plot_positions(runs, ["PIC", "NPIC set2"], "Fig. 11 analogue: x position, gain set 2", out / "fig11_position_set2.png")
+    desired = [float(params.controller.desired_mass[0]), float(params.controller.desired_damping[0]),
+               float(params.controller.desired_stiffness[0])]
+    for r in range(3):
+        _plot_estimates(runs, ["PIC", "NPIC set1"], r, desired,
+                        f"Fig. {8 + r} analogue: RLS estimates, {SGP[r]}, gain set 1", out / f"fig{8 + r:02d}_estimates_set1_{SGP[r].lower()}.png")
+        _plot_estimates(runs, ["PIC", "NPIC set2"], r, desired,
+                        f"Fig. {12 + r} analogue: RLS estimates, {SGP[r]}, gain set 2", out / f"fig{12 + r}_estimates_set2_{SGP[r].lower()}.png")
+    _plot_table4(t4data, table4, out / "table4_force_displacement.png")
+
+    log("[4/5] sensitivity to the unstated parameters")
+    sens = run_sensitivity(params, gain_sets, scenario, log)
+    _write_csv(out / "sensitivity.csv", sens)
+    variants = run_variants(params, scenario)
+    _write_csv(out / "position_variants.csv", variants)
+
+    log("[5/5] report")
+    k_t = float(params.torso.stiffness[0, 0])
+    k_d = float(params.controller.desired_stiffness[0])
+    summary = dict(
+        steady_state_bound_pct=100 * k_t / (k_t + k_d),
+        table5=table5, table4=table4, sensitivity=sens, variants=variants,
+        scenario=dict(n_steps=scenario.n_steps, dt=scenario.dt, integrator=scenario.integrator,
+                      move_duration=scenario.move_duration),
+        seconds=time.time() - start,
+    )
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    from ._reproduction_report import write_report
+
+    write_report(out_root / "REPRODUCTION.md", summary, params, gain_sets, scenario)
+    log(f"done in {summary['seconds']:.0f} s: {out}/ and {out_root / 'REPRODUCTION.md'}")
+    return summary
