@@ -37,7 +37,7 @@ class ControllerParams(NamedTuple):
     idc_kd: jnp.ndarray  # (18,) 1/s
     force_reference: jnp.ndarray  # (3,) F_ref at the end of the move (N), force tracking only
     rls: RLSParams
-    force_noise_std: jnp.ndarray  # () N, white noise on the measured force
+    force_noise_std: jnp.ndarray  # () N, white noise on the measured x forces
     force_filter_alpha: jnp.ndarray  # () first-order low-pass coefficient in (0, 1]; 1 = off
 
 

@@ -58,13 +58,23 @@ def _verdicts(summary):
     v.append(("NPIC set 1 has a larger mass error than PIC",
               "holds" if np.all(m1 > mp) else "does not hold",
               f"mass {m1.mean():.2f} vs {mp.mean():.2f} % (paper 55-77 vs 41-70 %)."))
+    frozen = [r for r in summary["sensitivity"]
+              if r["controller"] == "NPIC set2" and "frozen" in r["value"] and r["status"] != "diverged"]
+    frozen_text = ""
+    if frozen:
+        f = frozen[0]
+        frozen_text = (f" With the estimator nearly frozen at the desired values (theta(0) = desired, P(0) x1e-8) "
+                       f"NPIC set 2 is stable: final position error {f['position_final_error_pct']:.1f} % (PIC: "
+                       f"{bound:.1f} %), impedance errors {f['mass_mpe']:.3g} / {f['damping_mpe']:.3g} / "
+                       f"{f['stiffness_mpe']:.3g} %. This is the paper's qualitative picture, but it comes from "
+                       "gains of 400 amplifying small, unphysical offsets of an estimator that is not allowed to learn "
+                       "the actual impedance, not from impedance feedback working as described.")
     v.append(("NPIC with gain set 2 (all 400) tracks the mass to < 1 % and stays stable, at a larger position error",
               "does not hold" if "diverged" in n2_status else "see table",
               f"ours: status {', '.join(sorted(n2_status))}. With theta(0) = 0, K2 (C_d - C^) e' = 400 x 500 x e' "
               "is a large positive velocity feedback in the admittance input. Of the "
               f"{n2_tried} sensitivity variants it stays stable only in: "
-              f"{'; '.join(n2_stable) if n2_stable else 'none'} (a frozen estimator makes every correction "
-              "term zero, so NPIC is PIC)."))
+              f"{'; '.join(n2_stable) if n2_stable else 'none'}." + frozen_text))
     v.append(("The design criteria (position < 4 %, impedance < 1 %) are met by NPIC",
               "does not hold",
               f"no run of PIC or NPIC with the paper's gains gets below the {bound:.1f} % steady-state bound. "
@@ -177,7 +187,8 @@ def write_report(path, summary, params, gain_sets, scenario):
         "settings, torso mass or move duration; the mean position error moves only with the move duration "
         "(a longer move spends more time at small errors). The impedance errors are set by the estimator's "
         "start (theta(0), P(0)) and excitation; freezing it at the desired values gives near-zero impedance "
-        "errors by construction, which is the only way found here to get the paper's 1e-5 % stiffness errors. "
+        "errors by construction, which is the only way found here to approach the paper's tiny stiffness "
+        "and damping errors. "
         "Gain set 2: see its status column.",
         "",
         "## What does move position tracking",

@@ -140,8 +140,11 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
 
     # 1. measured wrench
     wrench = torso_wrench(torso, q, qd, carry.qdd_prev)
-    noise = ctrl.force_noise_std * jax.random.normal(
-        jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (18,))
+    # Noise on the measured x forces only: the impedance loop's input. (Noise of the same
+    # size on the torque channels, fed forward by the IDC against the weak rotational
+    # gains, makes the rotations random-walk away: a sensor-design question left open.)
+    noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * jax.random.normal(
+        jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (3,)))
     filtered = carry.force_filtered + ctrl.force_filter_alpha * (wrench + noise - carry.force_filtered)
     force = filtered[x_idx]
 

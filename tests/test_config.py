@@ -105,7 +105,7 @@ SCENARIO_CASES = [
     ("negative dt", lambda t: _sub(t, "dt_s = 0.001", "dt_s = -0.001"), "[simulation].dt_s", "> 0"),
     ("fractional step count", lambda t: _sub(t, "duration_s = 4.0", "duration_s = 4.0005"),
      "[simulation].duration_s", "whole number"),
-    ("unknown integrator", lambda t: _sub(t, 'integrator = "rk4"', 'integrator = "leapfrog"'),
+    ("unknown integrator", lambda t: _sub(t, 'integrator = "semi_implicit_euler"', 'integrator = "leapfrog"'),
      "[simulation].integrator", "expected one of"),
     ("move longer than the run", lambda t: _sub(t, "move_duration_s = 2.0", "move_duration_s = 9.0"),
      "[trajectory].move_duration_s", "exceeds"),
