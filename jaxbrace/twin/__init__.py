@@ -1,0 +1,26 @@
+"""MuJoCo / MJX twin of the brace: an independent cross-check of the JAX dynamics (issue 5).
+
+`python -m jaxbrace.twin` regenerates results/mujoco/. See mjcf.py for what the model has
+and leaves out, simulate.py for the torso coupling, fe_torso.py for the flexcomp torso.
+"""
+
+from .convert import q_to_qpos as q_to_qpos
+from .convert import qacc_to_qdd as qacc_to_qdd
+from .convert import qd_to_qvel as qd_to_qvel
+from .convert import qpos_to_q as qpos_to_q
+from .convert import qvel_to_qd as qvel_to_qd
+from .convert import torso_world_wrench as torso_world_wrench
+from .convert import torso_xfrc as torso_xfrc
+from .mjcf import brace_mjcf as brace_mjcf
+from .mjcf import build_model as build_model
+from .mjcf import massless_limbs as massless_limbs
+from .simulate import TORSO_MODES as TORSO_MODES
+from .simulate import get_state as get_state
+from .simulate import mjx_batched_rollout as mjx_batched_rollout
+from .simulate import mjx_model as mjx_model
+from .simulate import mjx_rollout as mjx_rollout
+from .simulate import mjx_step as mjx_step
+from .simulate import mujoco_closed_loop as mujoco_closed_loop
+from .simulate import mujoco_forward_dynamics as mujoco_forward_dynamics
+from .simulate import mujoco_rollout as mujoco_rollout
+from .simulate import set_state as set_state

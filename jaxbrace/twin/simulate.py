@@ -1,0 +1,259 @@
+"""Rollouts of the MuJoCo twin: MuJoCo C (mj_step, RK4) and MJX (jit, vmap).
+
+Torso coupling. The torso spring-damper is the world wrench of `convert.torso_world_wrench`
+(the same wrench MuJoCo's `xfrc_applied` takes). Two ways of applying it:
+
+* ``torso_mode="stage"`` (default, exact): the wrench is re-evaluated at every integrator
+  stage from the stage's state, as our RK4 does with F_e. MuJoCo C: through the
+  `mjcb_passive` callback (added to qfrc_passive, mapped like xfrc_applied); MJX: our RK4
+  around `mjx.forward` sets `xfrc_applied` at each stage (same tableau as MuJoCo's RK4).
+* ``torso_mode="step"``: `xfrc_applied` is set once per step from the state at its start and
+  held over MuJoCo's RK4 stages (zero-order hold): what a plain per-step loop does; first
+  order in dt, its error is measured in the report.
+
+Actuator forces are held over each step in both simulators (as in `jb.rollout`).
+"""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import mujoco
+from mujoco import mjx
+
+from .._types import Brace, State, Torso
+from .convert import (
+    q_to_qpos, qacc_to_qdd, qd_to_qvel, qpos_to_q, qvel_to_qd, quat_from_rotvec,
+    torso_world_wrench, torso_xfrc, wrench_to_qfrc,
+)
+from .mjcf import build_model
+
+TORSO_MODES = ("stage", "step", "none")
+
+
+def _check_mode(torso_mode):
+    if torso_mode not in TORSO_MODES:
+        raise ValueError(f"torso_mode must be one of {TORSO_MODES}, got {torso_mode!r}")
+
+
+def _check_vec(name, x, n=18):
+    x = np.asarray(x, dtype=float)
+    if x.shape != (n,):
+        raise ValueError(f"{name} must have shape ({n},), got {x.shape}")
+    return x
+
+
+@partial(jax.jit, static_argnames=())
+def _torso_qfrc(brace, torso, qpos, qvel):
+    q = qpos_to_q(brace, qpos)
+    return wrench_to_qfrc(qpos, torso_world_wrench(torso, q, qvel_to_qd(q, qvel)))
+
+
+_torso_xfrc_jit = jax.jit(torso_xfrc, static_argnames=("nbody",))
+
+
+@jax.jit
+def _to_ours(brace, qpos, qvel):
+    q = qpos_to_q(brace, qpos)
+    return q, qvel_to_qd(q, qvel)
+
+
+@jax.jit
+def _to_mujoco(brace, q, qd):
+    return q_to_qpos(brace, q), qd_to_qvel(q, qd)
+
+
+def set_state(brace: Brace, data: mujoco.MjData, q, qd):
+    """Write our (q (18,), qd (18,)) into a MuJoCo MjData."""
+    q, qd = _check_vec("q", q), _check_vec("qd", qd)
+    qpos, qvel = _to_mujoco(brace, q, qd)
+    data.qpos[:21], data.qvel[:18] = np.asarray(qpos), np.asarray(qvel)
+
+
+def get_state(brace: Brace, data: mujoco.MjData):
+    """(q (18,), qd (18,)) of a MuJoCo MjData."""
+    q, qd = _to_ours(brace, data.qpos[:21], data.qvel[:18])
+    return np.asarray(q), np.asarray(qd)
+
+
+def mujoco_forward_dynamics(model, brace: Brace, torso: Torso | None, q, qd, tau):
+    """(18,) qdd from MuJoCo C at the state (q, qd) with leg forces tau (18,) N.
+
+    `model` from `build_model(brace, torso)` (with the torso mass as armature) or
+    `build_model(brace)` (torso mass zero). `torso=None` applies no torso wrench.
+    """
+    data = mujoco.MjData(model)
+    set_state(brace, data, q, qd)
+    data.ctrl[:] = _check_vec("tau", tau)
+    if torso is not None:
+        data.xfrc_applied[:] = np.asarray(_torso_xfrc_jit(brace, torso, data.qpos, data.qvel, nbody=model.nbody))
+    mujoco.mj_forward(model, data)
+    return np.asarray(qacc_to_qdd(q, qd, data.qacc))
+
+
+class _TorsoCallback:
+    """mjcb_passive that adds the torso wrench at every stage (restores the old callback)."""
+
+    def __init__(self, brace, torso):
+        self.brace, self.torso = brace, torso
+
+    def __call__(self, model, data):
+        data.qfrc_passive[:18] += np.asarray(_torso_qfrc(self.brace, self.torso, data.qpos[:21], data.qvel[:18]))
+
+    def __enter__(self):
+        self.previous = mujoco.get_mjcb_passive()
+        mujoco.set_mjcb_passive(self)
+        return self
+
+    def __exit__(self, *exc):
+        mujoco.set_mjcb_passive(self.previous)
+
+
+def _plant_loop(model, brace, torso, state0, n_steps, tau_fn, torso_mode):
+    """Shared MuJoCo C loop; tau_fn(i, q, qd, t) -> (18,) gives the force held over step i."""
+    _check_mode(torso_mode)
+    data = mujoco.MjData(model)
+    set_state(brace, data, *state0)
+    mujoco.mj_forward(model, data)
+    qs, qds, taus = [], [], []
+    q, qd = get_state(brace, data)
+    qs.append(q), qds.append(qd)
+    use_cb = torso is not None and torso_mode == "stage"
+    ctx = _TorsoCallback(brace, torso) if use_cb else None
+    try:
+        if ctx is not None:
+            ctx.__enter__()
+        for i in range(n_steps):
+            tau = _check_vec("tau", tau_fn(i, q, qd, data.time))
+            data.ctrl[:] = tau
+            if torso is not None and torso_mode == "step":
+                data.xfrc_applied[:] = np.asarray(_torso_xfrc_jit(brace, torso, data.qpos, data.qvel, nbody=model.nbody))
+            mujoco.mj_step(model, data)
+            q, qd = get_state(brace, data)
+            qs.append(q), qds.append(qd), taus.append(tau)
+    finally:
+        if ctx is not None:
+            ctx.__exit__()
+    return State(q=np.stack(qs), qd=np.stack(qds)), np.stack(taus) if taus else np.zeros((0, 18))
+
+
+def mujoco_rollout(brace: Brace, torso: Torso | None, state0: State, taus, dt: float,
+                   torso_mode: str = "stage", torso_mass: bool = True):
+    """Open-loop MuJoCo C rollout (RK4, step dt s) under leg forces taus (N, 18) N.
+
+    Returns State(q (N+1, 18), qd (N+1, 18)) in our coordinates, the first being state0.
+    `torso_mass` adds M_T as armature (see `mjcf.build_model`); `torso=None`: no torso.
+    """
+    taus = np.asarray(taus, dtype=float)
+    if taus.ndim != 2 or taus.shape[1] != 18:
+        raise ValueError(f"taus must have shape (N, 18), got {taus.shape}")
+    model = build_model(brace, torso if (torso is not None and torso_mass) else None,
+                        timestep=dt, integrator="RK4")
+    states, _ = _plant_loop(model, brace, torso, state0, len(taus), lambda i, q, qd, t: taus[i], torso_mode)
+    return states
+
+
+def mujoco_closed_loop(brace: Brace, torso: Torso, policy, state0: State, n_steps: int, dt: float,
+                       torso_mode: str = "stage", torso_mass: bool = True, model=None):
+    """MuJoCo C as the plant of a controller written in JAX (or NumPy).
+
+    policy(q (18,), qd (18,), t (s)) -> tau (18,) N is called once per step on the state
+    measured from MuJoCo (converted to our coordinates) and held over the step, exactly
+    as a sampled controller acting on `jb.step` would be. Returns (State with N+1 rows,
+    taus (N, 18) applied). Pass `model` to reuse one (e.g. with other gains).
+    """
+    if model is None:
+        model = build_model(brace, torso if torso_mass else None, timestep=dt, integrator="RK4")
+    elif abs(model.opt.timestep - dt) > 1e-15:
+        raise ValueError(f"model timestep {model.opt.timestep} differs from dt {dt}")
+    return _plant_loop(model, brace, torso, state0, n_steps,
+                       lambda i, q, qd, t: np.asarray(policy(q, qd, t)), torso_mode)
+
+
+# --------------------------------------------------------------------------- MJX
+
+def mjx_model(brace: Brace, torso: Torso | None = None, dt: float = 1e-3):
+    """MJX model of the twin (torso mass as armature if `torso` is given)."""
+    return mjx.put_model(build_model(brace, torso, timestep=dt, integrator="RK4"))
+
+
+def _quat_mul(a, b):
+    w1, v1 = a[..., :1], a[..., 1:]
+    w2, v2 = b[..., :1], b[..., 1:]
+    return jnp.concatenate([w1 * w2 - jnp.sum(v1 * v2, -1, keepdims=True),
+                            w1 * v2 + w2 * v1 + jnp.cross(v1, v2)], axis=-1)
+
+
+def _integrate_free(qpos, vel, h):
+    """MuJoCo's mj_integratePos for three free joints: body-frame rotation of the quaternion."""
+    qp, v = qpos.reshape(3, 7), vel.reshape(3, 6)
+    quat = _quat_mul(qp[:, 3:], quat_from_rotvec(h * v[:, 3:]))
+    quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
+    return jnp.concatenate([qp[:, :3] + h * v[:, :3], quat], axis=-1).reshape(21)
+
+
+def _mjx_qacc(m, d, brace, torso, qpos, qvel, tau):
+    d = d.replace(qpos=qpos, qvel=qvel, ctrl=tau)
+    if torso is not None:
+        d = d.replace(xfrc_applied=torso_xfrc(brace, torso, qpos, qvel, nbody=m.nbody))
+    return mjx.forward(m, d).qacc
+
+
+def mjx_step(m, d, brace: Brace, torso: Torso | None, tau, torso_mode: str = "stage"):
+    """One RK4 step of MJX Data `d` with leg forces tau (18,); returns the new Data.
+
+    "stage": our RK4 (MuJoCo's tableau and position integration) with the torso wrench at
+    every stage. "step": `mjx.step` with xfrc_applied from the step's start.
+    """
+    _check_mode(torso_mode)
+    dt = m.opt.timestep
+    if torso_mode == "step" or torso is None:
+        d = d.replace(ctrl=tau)
+        if torso is not None:
+            d = d.replace(xfrc_applied=torso_xfrc(brace, torso, d.qpos, d.qvel, nbody=m.nbody))
+        return mjx.step(m, d)
+    qpos0, qvel0 = d.qpos, d.qvel
+    k_vel, k_acc = [qvel0], [_mjx_qacc(m, d, brace, torso, qpos0, qvel0, tau)]
+    for a in (0.5, 0.5, 1.0):
+        qpos = _integrate_free(qpos0, k_vel[-1], a * dt)
+        qvel = qvel0 + a * dt * k_acc[-1]
+        k_vel.append(qvel)
+        k_acc.append(_mjx_qacc(m, d, brace, torso, qpos, qvel, tau))
+    w = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
+    vel = sum(wi * k for wi, k in zip(w, k_vel))
+    acc = sum(wi * k for wi, k in zip(w, k_acc))
+    return d.replace(qpos=_integrate_free(qpos0, vel, dt), qvel=qvel0 + dt * acc, time=d.time + dt)
+
+
+def mjx_rollout(m, brace: Brace, torso: Torso | None, state0: State, taus, torso_mode: str = "stage"):
+    """MJX rollout (jit-able, vmap-able) under taus (N, 18); returns State with N+1 rows.
+
+    `m` from `mjx_model` (its timestep is the step). Pure function of its array inputs.
+    """
+    d = mjx.make_data(m)
+    d = d.replace(qpos=q_to_qpos(brace, state0.q), qvel=qd_to_qvel(state0.q, state0.qd))
+
+    def body(d, tau):
+        d = mjx_step(m, d, brace, torso, tau, torso_mode)
+        q = qpos_to_q(brace, d.qpos)
+        return d, (q, qvel_to_qd(q, d.qvel))
+
+    _, (qs, qds) = jax.lax.scan(body, d, taus)
+    return State(q=jnp.concatenate([state0.q[None], qs]), qd=jnp.concatenate([state0.qd[None], qds]))
+
+
+def mjx_batched_rollout(m, brace: Brace, torso: Torso, stiffness, state0: State, taus,
+                        torso_mode: str = "stage"):
+    """MJX rollouts of a batch of patients differing in torso stiffness, under one jit.
+
+    Args:
+      stiffness: (B, 3, 6) torso stiffness per patient. taus: (N, 18) shared leg forces.
+    Returns State(q (B, N+1, 18), qd (B, N+1, 18)).
+    """
+    stiffness = jnp.asarray(stiffness)
+    if stiffness.ndim != 3 or stiffness.shape[1:] != (3, 6):
+        raise ValueError(f"stiffness must have shape (B, 3, 6), got {stiffness.shape}")
+    run = lambda k: mjx_rollout(m, brace, torso._replace(stiffness=k), state0, taus, torso_mode)
+    return jax.jit(jax.vmap(run))(stiffness)
