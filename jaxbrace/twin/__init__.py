@@ -16,6 +16,8 @@ from .mjcf import build_model as build_model
 from .mjcf import massless_limbs as massless_limbs
 from .simulate import TORSO_MODES as TORSO_MODES
 from .simulate import get_state as get_state
+from .simulate import jax_closed_loop as jax_closed_loop
+from .simulate import leg_pd_policy as leg_pd_policy
 from .simulate import mjx_batched_rollout as mjx_batched_rollout
 from .simulate import mjx_model as mjx_model
 from .simulate import mjx_rollout as mjx_rollout

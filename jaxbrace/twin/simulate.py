@@ -257,3 +257,38 @@ def mjx_batched_rollout(m, brace: Brace, torso: Torso, stiffness, state0: State,
         raise ValueError(f"stiffness must have shape (B, 3, 6), got {stiffness.shape}")
     run = lambda k: mjx_rollout(m, brace, torso._replace(stiffness=k), state0, taus, torso_mode)
     return jax.jit(jax.vmap(run))(stiffness)
+
+
+def leg_pd_policy(brace: Brace, q_target, kp: float = 5e3, kd: float = 20.0, move_duration: float = 1.0):
+    """A simple jitted PD on the leg lengths, policy(q, qd, t) -> tau (18,) N.
+
+    Tracks the leg lengths of `jb.cubic_trajectory(q_target (18,), move_duration, t)`:
+    tau = kp (l_d - l(q)) + kd (dl_d/dt - J(q) qd). For testing the closed-loop plant.
+    """
+    from .._kinematics import jacobian, leg_lengths
+    from .._trajectory import cubic_trajectory
+
+    q_target = jnp.asarray(q_target)
+
+    @jax.jit
+    def policy(q, qd, t):
+        qdes, qddes, _ = cubic_trajectory(q_target, move_duration, t)
+        l_d, ld_d = jax.jvp(lambda x: leg_lengths(brace, x), (qdes,), (qddes,))
+        return kp * (l_d - leg_lengths(brace, q)) + kd * (ld_d - jacobian(brace, q) @ qd)
+
+    return policy
+
+
+def jax_closed_loop(brace: Brace, torso: Torso, policy, state0: State, n_steps: int, dt: float,
+                    integrator: str = "rk4"):
+    """The same sampled loop with `jb.step` as the plant (reference for `mujoco_closed_loop`)."""
+    from .._integrate import step
+
+    step_jit = jax.jit(step, static_argnames=("integrator",))
+    state = State(jnp.asarray(state0.q), jnp.asarray(state0.qd))
+    qs, qds, taus = [state.q], [state.qd], []
+    for i in range(n_steps):
+        tau = jnp.asarray(policy(state.q, state.qd, i * dt))
+        state = step_jit(brace, torso, state, tau, dt, integrator=integrator)
+        qs.append(state.q), qds.append(state.qd), taus.append(tau)
+    return State(q=np.asarray(jnp.stack(qs)), qd=np.asarray(jnp.stack(qds))), np.asarray(jnp.stack(taus))
