@@ -47,15 +47,20 @@ class FEParams(NamedTuple):
     solref: tuple = (0.01, 1.0)  # contact (timeconst s, dampratio)
     solimp: tuple = (0.9, 0.95, 0.001, 0.5, 2.0)  # MuJoCo default
     flex_damping: float = 0.05  # Rayleigh stiffness-proportional damping of the flex, s
-    kp: float = 1e5  # position-actuator stiffness per leg, N/m
-    kv: float = 1e3  # its damping, N s/m
+    kp: float = 3e4  # position-actuator stiffness per leg, N/m
+    # Its damping, N s/m. The "discrete" integrator treats kv implicitly, so the recorded
+    # (explicit) actuator_force differs from the force that acted by O(h kv d(ldot)):
+    # ~1.6 N rms on ring B with kv = 1e3, 0.5 N with 300 (REPORT.md); kept small.
+    kv: float = 100.0
     displacement: float = -12e-3  # ring x displacement, m
     move_duration: float = 1.0  # cubic move, s
     hold: float = 0.5  # held afterwards, s
-    timestep: float = 1e-3  # s
+    timestep: float = 2e-3  # s (1e-3 changes the forces by < 1 %, see REPORT.md)
     pad_angles_deg: tuple = (-35.0, 0.0, 35.0, 145.0, 180.0, 215.0)  # around the torso axis
     pad_thickness: float = 0.01  # m
     pad_size: tuple = (0.02, 0.03)  # tangential x vertical face, m (6 cm^2)
+    integrator: str = "discrete"  # MuJoCo 4: flex elasticity needs "discrete" or "Euler"
+    moving_rings: tuple = (0, 1, 2)  # rings driven (0, 1, 2 = B, C, D); the others held home
 
 
 def torso_mesh(shape: TorsoShape):
@@ -192,7 +197,7 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
       <pin id="{" ".join(str(int(i)) for i in pinned)}"/>
     </flexcomp>'''
     xml = brace_mjcf(
-        brace, timestep=params.timestep, integrator="discrete", extra_worldbody=flex,
+        brace, timestep=params.timestep, integrator=params.integrator, extra_worldbody=flex,
         extra_body=_pad_xml(brace, pads, params), contact=True,
         actuator="position", position_gains=(params.kp, params.kv),
     )
@@ -224,7 +229,7 @@ def _pad_contact_forces(model, data, pad_geoms):
 
 
 def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = FEParams(),
-                      record_every: int = 5):
+                      record_every: int = 3):
     """Drive every ring `params.displacement` in x along the cubic; record the interaction.
 
     Returns a dict of arrays sampled every `record_every` steps: t (T,), q (T, 18) measured
@@ -244,7 +249,12 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     # Weightless torso: cancel gravity on each free vertex body.
     for b in info["flex_bodies"]:
         data.xfrc_applied[b, :3] = -model.body_mass[b] * model.opt.gravity
-    target = jnp.tile(jnp.asarray([params.displacement, 0, 0, 0, 0, 0]), 3)
+    target = np.zeros(18)
+    for k in params.moving_rings:
+        if k not in (0, 1, 2):
+            raise ValueError(f"moving_rings must be in (0, 1, 2), got {params.moving_rings}")
+        target[6 * k] = params.displacement
+    target = jnp.asarray(target)
     n_steps = int(round((params.move_duration + params.hold) / params.timestep))
     times = np.arange(n_steps + 1) * params.timestep
     q_des_all = np.asarray(cubic_trajectory(target, params.move_duration, jnp.asarray(times))[0])
@@ -252,7 +262,7 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     rows = dict(t=[], q=[], q_des=[], tau=[], pad_force=[], ring_contact=[])
     dof = [model.jnt_dofadr[model.joint(f"free{k + 1}").id] for k in range(3)]
     for i in range(n_steps + 1):
-        data.ctrl[:] = lengths[min(i + 1, n_steps)]  # target at the end of the step
+        data.ctrl[:] = lengths[i]  # the target at the current time (recorded tau consistent)
         if i % record_every == 0:
             mujoco.mj_forward(model, data)
             q, _ = get_state(brace, data)
@@ -264,10 +274,11 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
             rows["ring_contact"].append(np.stack([data.qfrc_constraint[a:a + 6] for a in dof]))
         if i < n_steps:
             mujoco.mj_step(model, data)
-            if not np.all(np.isfinite(data.qpos)):
+            if data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or not np.all(np.isfinite(data.qpos)):
                 raise FloatingPointError(f"FE run diverged at t = {data.time:.4f} s")
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["info"] = info
+    out["move_duration"] = params.move_duration
     return out
 
 
@@ -278,3 +289,89 @@ def jax_vmap_lengths(brace, qs):
     from .._kinematics import leg_lengths
 
     return jax.jit(jax.vmap(lambda q: leg_lengths(brace, q)))(qs)
+
+
+def fit_stiffness(displacement, force):
+    """Least-squares line force = k displacement + c (the paper's linear fit in MATLAB's CFT).
+
+    Args: displacement (T,) m, force (T,) N, both signed along x (force on the torso).
+    Returns (k N/m, half-width of its 95 % confidence interval N/m, c N).
+    """
+    x, f = np.asarray(displacement, float), np.asarray(force, float)
+    if x.shape != f.shape or x.ndim != 1 or len(x) < 3:
+        raise ValueError(f"need two equal (T,) arrays with T >= 3, got {x.shape}, {f.shape}")
+    a = np.stack([x, np.ones_like(x)], axis=1)
+    coef, res, *_ = np.linalg.lstsq(a, f, rcond=None)
+    dof = len(x) - 2
+    sigma2 = float(np.sum((a @ coef - f) ** 2)) / dof
+    cov = sigma2 * np.linalg.inv(a.T @ a)
+    return float(coef[0]), float(1.96 * np.sqrt(cov[0, 0])), float(coef[1])
+
+
+def interaction_x(run):
+    """(T, 3) x force (N) that the brace exerts on the torso at rings B, C, D (= -pads' force)."""
+    t = len(run["t"])
+    return -run["pad_force"].reshape(t, 3, 6, 3).sum(axis=2)[..., 0]
+
+
+def stiffness_table(run, against="measured"):
+    """Per ring (3,) of (k, ci95, c) from force on the torso vs ring x displacement.
+
+    against: "measured" (ring displacement in MuJoCo) or "desired" (the cubic, as the paper).
+    """
+    f = interaction_x(run)
+    x = run["q"][:, 0::6] if against == "measured" else run["q_des"][:, 0::6]
+    return [fit_stiffness(x[:, k], f[:, k]) for k in range(3)]
+
+
+def pressure_table(run):
+    """Per ring: paper-style pressure mean_t |F_x| / 6 cm^2, peak pad pressure (peak normal
+    force of one pad / 6 cm^2) and peak mean pressure over the pads in contact (kPa)."""
+    t = len(run["t"])
+    normals = np.array([p[2] for p in run["info"]["pads"]]).reshape(3, 6, 3)
+    pf = run["pad_force"].reshape(t, 3, 6, 3)
+    normal_force = np.einsum("tkpi,kpi->tkp", pf, normals)  # >= 0 when pressed
+    fx = np.abs(interaction_x(run))
+    rows = []
+    for k in range(3):
+        n_contact = np.maximum((normal_force[:, k] > 1e-3).sum(axis=1), 1)
+        rows.append(dict(
+            paper_style_kpa=float(fx[:, k].mean() / PAD_AREA / 1e3),
+            peak_pad_kpa=float(normal_force[:, k].max() / PAD_AREA / 1e3),
+            peak_contact_mean_kpa=float((normal_force[:, k].sum(axis=1) / (n_contact * PAD_AREA)).max() / 1e3),
+            peak_force_n=float(fx[:, k].max()),
+        ))
+    return rows
+
+
+def eq40_wrench(brace, torso_free, run, motion="desired"):
+    """Paper Eq. (40): F_e = J^T tau - M qdd - C qd - G from the MuJoCo actuator forces.
+
+    motion: "desired" (the cubic q, qd, qdd, as the paper) or "measured" (MuJoCo ring poses,
+    qd and qdd by central differences). Returns (T, 18) generalised wrench on the torso.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from .._dynamics import coriolis_forces, gravity_forces, mass_matrix
+    from .._kinematics import jacobian
+    from .._trajectory import cubic_trajectory
+
+    t = jnp.asarray(run["t"])
+    if motion == "desired":
+        target = jnp.asarray(run["q_des"][-1])
+        # The cubic is exactly recovered from its end point and duration.
+        duration = float(run["move_duration"])
+        q, qd, qdd = cubic_trajectory(target, duration, t)
+    elif motion == "measured":
+        q = jnp.asarray(run["q"])
+        qd = jnp.gradient(q, t, axis=0)
+        qdd = jnp.gradient(qd, t, axis=0)
+    else:
+        raise ValueError(f"motion must be 'desired' or 'measured', got {motion!r}")
+
+    def one(q, qd, qdd, tau):
+        return (jacobian(brace, q).T @ tau - mass_matrix(brace, q) @ qdd
+                - coriolis_forces(brace, q, qd) - gravity_forces(brace, q))
+
+    return np.asarray(jax.jit(jax.vmap(one))(q, qd, qdd, jnp.asarray(run["tau"])))
