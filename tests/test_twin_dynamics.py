@@ -3,6 +3,7 @@
 Each check fails on a wrong sign, frame or inertia (see test_wrong_inertia_is_detected).
 """
 
+import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -12,6 +13,7 @@ import jaxbrace as jb
 from jaxbrace import twin
 
 DT, N = 1e-3, 1000  # 1 s; one shape so that jb.rollout compiles once per session
+FD = jax.jit(jb.forward_dynamics)
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +67,7 @@ def test_accelerations_random_states(models):
     for _ in range(5):
         q, qd = _random_state(rng)
         tau = rng.normal(size=18) * 20.0
-        ours = np.asarray(jb.forward_dynamics(brace, torso0, q, qd, tau))
+        ours = np.asarray(FD(brace, torso0, q, qd, tau))
         theirs = twin.mujoco_forward_dynamics(m, brace, torso0, q, qd, tau)
         assert np.max(np.abs(theirs - ours)) < 1e-9 * np.max(np.abs(ours))
 
@@ -78,7 +80,7 @@ def test_accelerations_with_torso_mass(models):
     for rot, tol in ((0.0, 1e-9), (1e-2, 1e-4)):
         q, qd = _random_state(rng, rot=rot)
         tau = rng.normal(size=18) * 20.0
-        ours = np.asarray(jb.forward_dynamics(brace, torso, q, qd, tau))
+        ours = np.asarray(FD(brace, torso, q, qd, tau))
         theirs = twin.mujoco_forward_dynamics(m, brace, torso, q, qd, tau)
         assert np.max(np.abs(theirs - ours)) < tol * np.max(np.abs(ours))
 
@@ -91,7 +93,7 @@ def test_wrong_inertia_is_detected(models):
     m = twin.build_model(brace._replace(ring_inertia=jnp.asarray(inertia)))
     q, qd = _random_state(np.random.default_rng(4))
     tau = np.random.default_rng(5).normal(size=18) * 20.0
-    ours = np.asarray(jb.forward_dynamics(brace, torso0, q, qd, tau))
+    ours = np.asarray(FD(brace, torso0, q, qd, tau))
     theirs = twin.mujoco_forward_dynamics(m, brace, torso0, q, qd, tau)
     assert np.max(np.abs(theirs - ours)) > 1e-2 * np.max(np.abs(ours))
 

@@ -300,6 +300,8 @@ def fit_stiffness(displacement, force):
     x, f = np.asarray(displacement, float), np.asarray(force, float)
     if x.shape != f.shape or x.ndim != 1 or len(x) < 3:
         raise ValueError(f"need two equal (T,) arrays with T >= 3, got {x.shape}, {f.shape}")
+    if np.ptp(x) == 0.0:  # a ring that did not move: no slope
+        return float("nan"), float("nan"), float(np.mean(f))
     a = np.stack([x, np.ones_like(x)], axis=1)
     coef, res, *_ = np.linalg.lstsq(a, f, rcond=None)
     dof = len(x) - 2

@@ -232,16 +232,25 @@ def mjx_rollout(m, brace: Brace, torso: Torso | None, state0: State, taus, torso
 
     `m` from `mjx_model` (its timestep is the step). Pure function of its array inputs.
     """
-    d = mjx.make_data(m)
-    d = d.replace(qpos=q_to_qpos(brace, state0.q), qvel=qd_to_qvel(state0.q, state0.qd))
+    d0 = mjx.make_data(m)
+    carry = (q_to_qpos(brace, state0.q), qd_to_qvel(state0.q, state0.qd), d0.time)
 
-    def body(d, tau):
-        d = mjx_step(m, d, brace, torso, tau, torso_mode)
+    def body(carry, tau):
+        # Only (qpos, qvel, time) are carried: mjx.step may change the dtypes of Data's
+        # integer fields, which a scan carry must not.
+        qpos, qvel, time = carry
+        d = mjx_step(m, d0.replace(qpos=qpos, qvel=qvel, time=time), brace, torso, tau, torso_mode)
         q = qpos_to_q(brace, d.qpos)
-        return d, (q, qvel_to_qd(q, d.qvel))
+        return (d.qpos, d.qvel, d.time), (q, qvel_to_qd(q, d.qvel))
 
-    _, (qs, qds) = jax.lax.scan(body, d, taus)
+    _, (qs, qds) = jax.lax.scan(body, carry, taus)
     return State(q=jnp.concatenate([state0.q[None], qs]), qd=jnp.concatenate([state0.qd[None], qds]))
+
+
+@partial(jax.jit, static_argnames=("torso_mode",))
+def _batched(m, brace, torso, stiffness, state0, taus, torso_mode):
+    run = lambda k: mjx_rollout(m, brace, torso._replace(stiffness=k), state0, taus, torso_mode)
+    return jax.vmap(run)(stiffness)
 
 
 def mjx_batched_rollout(m, brace: Brace, torso: Torso, stiffness, state0: State, taus,
@@ -249,14 +258,15 @@ def mjx_batched_rollout(m, brace: Brace, torso: Torso, stiffness, state0: State,
     """MJX rollouts of a batch of patients differing in torso stiffness, under one jit.
 
     Args:
-      stiffness: (B, 3, 6) torso stiffness per patient. taus: (N, 18) shared leg forces.
+      m: from `mjx_model` (dt = its timestep). stiffness: (B, 3, 6) torso stiffness per
+      patient. taus: (N, 18) shared leg forces. Compiled once per (B, N, torso_mode).
     Returns State(q (B, N+1, 18), qd (B, N+1, 18)).
     """
     stiffness = jnp.asarray(stiffness)
     if stiffness.ndim != 3 or stiffness.shape[1:] != (3, 6):
         raise ValueError(f"stiffness must have shape (B, 3, 6), got {stiffness.shape}")
-    run = lambda k: mjx_rollout(m, brace, torso._replace(stiffness=k), state0, taus, torso_mode)
-    return jax.jit(jax.vmap(run))(stiffness)
+    _check_mode(torso_mode)
+    return _batched(m, brace, torso, stiffness, state0, jnp.asarray(taus), torso_mode)
 
 
 def leg_pd_policy(brace: Brace, q_target, kp: float = 5e3, kd: float = 20.0, move_duration: float = 1.0):

@@ -1,0 +1,48 @@
+"""The flexcomp torso experiment: mesh, contact-force bookkeeping, Eq. (40), the line fit."""
+
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from jaxbrace import twin
+from jaxbrace.twin import fe_torso as fe
+
+
+def test_torso_mesh_is_valid():
+    shape = fe.TorsoShape(n_cross=3, n_height=4)
+    pts, tets = fe.torso_mesh(shape)
+    a, b, c, d = (pts[tets[:, r]] for r in range(4))
+    vol = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6
+    assert np.all(vol > 0)
+    ellipse = np.pi * shape.half_width * shape.half_depth * shape.height
+    assert 0.8 * ellipse < fe.mesh_volume(pts, tets) <= ellipse
+    assert pts[:, 1].min() == 0.0 and np.isclose(pts[:, 1].max(), shape.height)
+    with pytest.raises(ValueError, match="n_cross"):
+        fe.torso_mesh(shape._replace(n_cross=1))
+
+
+def test_fit_stiffness():
+    x = np.linspace(0, -0.012, 50)
+    k, ci, c = fe.fit_stiffness(x, 2000.0 * x + 0.3)
+    assert abs(k - 2000.0) < 1e-8 and ci < 1e-6 and abs(c - 0.3) < 1e-10
+    assert np.isnan(fe.fit_stiffness(np.zeros(5), np.ones(5))[0])
+    with pytest.raises(ValueError):
+        fe.fit_stiffness(x, x[:-1])
+
+
+def test_short_fe_run_forces_and_eq40():
+    """Ring B pushed 4 mm in 0.3 s into a coarse torso: the torso resists (force on it along
+    -x), the pad forces equal the constraint force on the ring, and Eq. (40) on the
+    massless-leg brace recovers that force once the motion is held (during the move the
+    recorded explicit actuator forces differ from the implicitly integrated ones)."""
+    brace = jb.load_config()
+    shape = fe.TorsoShape(n_cross=3, n_height=6)
+    params = fe.FEParams(displacement=-4e-3, move_duration=0.3, hold=0.1, moving_rings=(0,), kv=30.0)
+    run = fe.run_fe_experiment(brace, shape, params)
+    fx = fe.interaction_x(run)
+    assert fx[-1, 0] < -0.5  # N: the brace pushes the torso along -x
+    contact_b = run["ring_contact"][:, 0, :3]
+    pads_b = run["pad_force"].reshape(len(run["t"]), 3, 6, 3).sum(axis=2)[:, 0]
+    np.testing.assert_allclose(contact_b, pads_b, atol=1e-9)
+    w = fe.eq40_wrench(twin.massless_limbs(brace), None, run, "desired")
+    assert abs(w[-1, 0] - fx[-1, 0]) < 0.05 * abs(fx[-1, 0])
