@@ -70,6 +70,19 @@ def test_closed_loop_pd_mujoco_plant_1s(models):
     assert np.max(np.abs(tau_ref - tau_mj[::10])) < 1e-6 * np.max(np.abs(tau_mj))
 
 
+def test_closed_loop_stateful_policy(models):
+    """An optax-style stateful controller (here PD plus a step counter) gets the same plant."""
+    brace, torso = models
+    _, policy = _pd_setup(brace)
+    s0, n = jb.State(jnp.zeros(18), jnp.zeros(18)), 50
+    plain, tau_plain = twin.mujoco_closed_loop(brace, torso, policy, s0, n, DT)
+    stateful = lambda q, qd, t, count: (policy(q, qd, t), count + 1)
+    got, tau, count = twin.mujoco_closed_loop(brace, torso, stateful, s0, n, DT, policy_state=0)
+    assert count == n
+    np.testing.assert_array_equal(got.q, plain.q)
+    np.testing.assert_array_equal(tau, tau_plain)
+
+
 @pytest.mark.slow
 def test_closed_loop_pd_both_plants(models):
     """The full check: the same sampled loop run on jb.step and on MuJoCo C."""

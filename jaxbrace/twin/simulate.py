@@ -156,20 +156,34 @@ def mujoco_rollout(brace: Brace, torso: Torso | None, state0: State, taus, dt: f
 
 
 def mujoco_closed_loop(brace: Brace, torso: Torso, policy, state0: State, n_steps: int, dt: float,
-                       torso_mode: str = "stage", torso_mass: bool = True, model=None):
+                       torso_mode: str = "stage", torso_mass: bool = True, model=None,
+                       policy_state=None):
     """MuJoCo C as the plant of a controller written in JAX (or NumPy).
 
     policy(q (18,), qd (18,), t (s)) -> tau (18,) N is called once per step on the state
     measured from MuJoCo (converted to our coordinates) and held over the step, exactly
-    as a sampled controller acting on `jb.step` would be. Returns (State with N+1 rows,
-    taus (N, 18) applied). Pass `model` to reuse one (e.g. with other gains).
+    as a sampled controller acting on `jb.step` would be. With `policy_state` given, the
+    controller is stateful (optax style): policy(q, qd, t, policy_state) -> (tau,
+    policy_state), e.g. an RLS estimator inside NPIC.
+
+    Returns (State with N+1 rows, taus (N, 18) applied), plus the final policy_state when
+    one was given. Pass `model` to reuse one (e.g. with other gains).
     """
     if model is None:
         model = build_model(brace, torso if torso_mass else None, timestep=dt, integrator="RK4")
     elif abs(model.opt.timestep - dt) > 1e-15:
         raise ValueError(f"model timestep {model.opt.timestep} differs from dt {dt}")
-    return _plant_loop(model, brace, torso, state0, n_steps,
-                       lambda i, q, qd, t: np.asarray(policy(q, qd, t)), torso_mode)
+    if policy_state is None:
+        return _plant_loop(model, brace, torso, state0, n_steps,
+                           lambda i, q, qd, t: np.asarray(policy(q, qd, t)), torso_mode)
+    holder = [policy_state]
+
+    def tau_fn(i, q, qd, t):
+        tau, holder[0] = policy(q, qd, t, holder[0])
+        return np.asarray(tau)
+
+    states, taus = _plant_loop(model, brace, torso, state0, n_steps, tau_fn, torso_mode)
+    return states, taus, holder[0]
 
 
 # --------------------------------------------------------------------------- MJX
