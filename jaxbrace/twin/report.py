@@ -285,7 +285,7 @@ def _md_table(rows, cols=None):
     cols = cols or list(rows[0].keys())
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for r in rows:
-        lines.append("| " + " | ".join(_fmt(r[c], 4) for c in cols) + " |")
+        lines.append("| " + " | ".join(_fmt(r[c], 4).replace("|", "\\|") for c in cols) + " |")
     return "\n".join(lines)
 
 
@@ -383,7 +383,10 @@ displacement. contact_k is the slope of the true contact force in the same run.
 RMS residual of Eq. (40) against the contact force, ring B, all rings, measured motion:
 {meta['eq40_rms_residual_ringB_n']:.3g} N (the "discrete" integrator applies the actuators' kv implicitly, so the
 recorded explicit actuator_force is not exactly what acted; the residual scales with h kv:
-1.6 N at kv = 1e3, 0.5 N at 300).
+1.6 N at kv = 1e3, 0.5 N at 300). The Eq. (40) slopes are therefore 4-10 % below the
+direct contact slopes: the mismatch acts during the move, and the analytical model also
+carries limb masses that the MuJoCo brace lacks (not separated here); at the held end
+point Eq. (40) and the contact force agree to < 1 %.
 
 {_md_table(t4)}
 
