@@ -83,6 +83,10 @@ from ._simulate import Scenario as Scenario
 from ._simulate import SimParams as SimParams
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
+from ._simulate import ControllerState as ControllerState
+from ._simulate import controller_init as controller_init
+from ._simulate import controller_step as controller_step
+from ._simulate import make_policy as make_policy
 from ._simulate import simulate_trajectory as simulate_trajectory
 
 # Simulation

@@ -1,16 +1,19 @@
 """The closed-loop rollout: brace + torso under IDC / PIC / PIC-force / NPIC with RLS.
 
-`simulate(params, scenario)` is one jit-compiled `lax.scan` over time. Every gain,
+`simulate(params, scenario)` is one jit-compiled `lax.scan` over time; the controller
+itself is `controller_init` / `controller_step` (also as `make_policy` for an external
+plant such as the MuJoCo twin). Every gain,
 impedance, torso and brace parameter lives in `params` as an array leaf, so the same
 function can be `jax.grad`-ed and `jax.vmap`-ed; `scenario` holds the structure
 (controller kind, horizon, dt, integrator, trajectory) and is static.
 
 Order of one control period k (zero-order hold of the actuator forces over dt):
- 1. measure the torso wrench at (q, qd); its inertial part M_T qdd uses the plant's
-    acceleration of the previous period (a real force sensor sees it with that delay
-    in a sampled loop; it avoids an algebraic loop). Optional noise and low-pass filter;
- 2. regressor phi = [e'', e', e] with e = x_d - x; e'' from the plant's acceleration of
-    the previous period ("model") or a backward difference of e' ("difference");
+ 1. measure the torso wrench at (q, qd); its inertial part M_T qdd uses the mean
+    acceleration of the previous period, (qd - qd_prev) / dt, which for semi-implicit
+    Euler is exactly the plant's (a sampled force sensor sees it with that delay; it
+    avoids an algebraic loop). Optional noise and low-pass filter;
+ 2. regressor phi = [e'', e', e] with e = x_d - x; e'' = x_d'' - that acceleration
+    ("model") or a backward difference of e' ("difference");
  3. RLS update of [M^, C^, K^] per ring (all controllers, so PIC's estimates exist too);
  4. outer loop: admittance filter (Eq. 28) with F_m (PIC), F_m - F_ref (force tracking)
     or F_e^d of Eq. (39) (NPIC) -> virtual pose x_v; IDC uses x_d directly;
@@ -38,7 +41,7 @@ from ._control import (
     idc_generalized_force,
     npic_desired_force,
 )
-from ._eom import dynamics_terms, forward_dynamics_from_terms
+from ._eom import DynamicsTerms, dynamics_terms, forward_dynamics_from_terms
 from ._integrate import step as plant_step
 from ._kinematics import leg_lengths
 from ._rls import RLSState, rls_init, rls_update
@@ -79,13 +82,30 @@ class Scenario(NamedTuple):
     initial_offset: tuple = (0.0,) * 18  # (18,) start at q = offset (at rest) instead of home
 
 
-class LoopState(NamedTuple):
-    mech: State
-    qdd_prev: jnp.ndarray  # (18,) plant acceleration of the previous period
+class ControllerState(NamedTuple):
+    """Everything the controller remembers between periods (init/update pattern)."""
+
+    qd_prev: jnp.ndarray  # (18,) measured velocity of the previous period
     e_dot_prev: jnp.ndarray  # (3,)
     force_filtered: jnp.ndarray  # (18,) measured torso wrench after the low-pass filter
     admittance: AdmittanceState
     rls: RLSState
+
+
+class ControlInfo(NamedTuple):
+    """What one controller period computed, for records and for the plant to reuse."""
+
+    tau: jnp.ndarray  # (18,) actuator forces (N)
+    terms: DynamicsTerms  # M, C qd + G, J at the measured state
+    x_desired: jnp.ndarray  # (3,)
+    x_virtual: jnp.ndarray  # (3,)
+    force: jnp.ndarray  # (3,) measured x force
+    theta_hat: jnp.ndarray  # (3, 3)
+
+
+class LoopState(NamedTuple):
+    mech: State
+    controller: ControllerState
     status: jnp.ndarray  # () int
 
 
@@ -116,53 +136,58 @@ def _check_scenario(scenario: Scenario):
         raise ValueError("scenario: n_steps, dt and move_duration must be positive")
 
 
-def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
+def controller_init(params: SimParams, scenario: Scenario) -> ControllerState:
+    """Controller state at t = 0, the brace at rest at its start pose."""
     zeros18 = jnp.zeros(18)
-    return LoopState(
-        mech=State(jnp.asarray(scenario.initial_offset, dtype=jnp.float64), zeros18),
-        qdd_prev=zeros18,
+    q0 = jnp.asarray(scenario.initial_offset, dtype=jnp.float64)
+    return ControllerState(
+        qd_prev=zeros18,
         e_dot_prev=jnp.zeros(3),
-        force_filtered=torso_wrench(params.torso, zeros18, zeros18, zeros18),
+        force_filtered=torso_wrench(params.torso, q0, zeros18, zeros18),
         admittance=AdmittanceState(jnp.zeros(3), jnp.zeros(3)),
         rls=rls_init(params.controller.rls),
-        status=jnp.asarray(STATUS_OK),
     )
 
 
-def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
+def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerState, q, qd, k):
+    """One control period k from the measured state (q, qd): returns (ControlInfo, ControllerState).
+
+    The measured torso wrench is the torso model at (q, qd) with the acceleration of the
+    previous period, (qd - qd_prev) / dt (what a sampled force sensor sees; it avoids an
+    algebraic loop through the torso mass). This is all the controller knows of the
+    plant, so the same function drives our model or the MuJoCo twin.
+    """
     brace, torso, ctrl = params
     x_idx = jnp.asarray(X_INDICES)
     dt = scenario.dt
     t = k * dt
-    q, qd = carry.mech
-    disp = jnp.asarray(scenario.displacement)
-    q_d, qd_d, qdd_d = cubic_trajectory(disp, scenario.move_duration, t)
+    q_d, qd_d, qdd_d = cubic_trajectory(jnp.asarray(scenario.displacement), scenario.move_duration, t)
+    qdd_prev = (qd - cstate.qd_prev) / dt
 
-    # 1. measured wrench
-    wrench = torso_wrench(torso, q, qd, carry.qdd_prev)
-    # Noise on the measured x forces only: the impedance loop's input. (Noise of the same
-    # size on the torque channels, fed forward by the IDC against the weak rotational
-    # gains, makes the rotations random-walk away: a sensor-design question left open.)
+    # 1. measured wrench. Noise on the x forces only, the impedance loop's input (noise of
+    # that size on the torque channels, fed forward by the IDC against its weak
+    # rotational gains, makes the rotations random-walk away).
+    wrench = torso_wrench(torso, q, qd, qdd_prev)
     noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * jax.random.normal(
         jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (3,)))
-    filtered = carry.force_filtered + ctrl.force_filter_alpha * (wrench + noise - carry.force_filtered)
+    filtered = cstate.force_filtered + ctrl.force_filter_alpha * (wrench + noise - cstate.force_filtered)
     force = filtered[x_idx]
 
     # 2. regressor
     e = q_d[x_idx] - q[x_idx]
     e_dot = qd_d[x_idx] - qd[x_idx]
     if scenario.acceleration_source == "model":
-        e_ddot = qdd_d[x_idx] - carry.qdd_prev[x_idx]
+        e_ddot = qdd_d[x_idx] - qdd_prev[x_idx]
     else:
-        e_ddot = (e_dot - carry.e_dot_prev) / dt
+        e_ddot = (e_dot - cstate.e_dot_prev) / dt
     phi = jnp.stack([e_ddot, e_dot, e], axis=-1)
 
     # 3. impedance estimate
-    rls = rls_update(ctrl.rls, carry.rls, phi, force)
+    rls = rls_update(ctrl.rls, cstate.rls, phi, force)
 
     # 4. outer loop -> reference for the inner loop
     q_ref, qd_ref, qdd_ref = q_d, qd_d, qdd_d
-    admittance = carry.admittance
+    admittance = cstate.admittance
     if scenario.controller != "idc":
         if scenario.controller == "pic":
             force_in = force
@@ -171,19 +196,47 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
             force_in = force - ctrl.force_reference * (3 * shape**2 - 2 * shape**3)
         else:  # npic
             force_in = npic_desired_force(ctrl, rls.theta, e, e_dot, e_ddot, force)
-        admittance, ev_ddot = admittance_step(ctrl, carry.admittance, force_in, dt)
-        q_ref = q_d.at[x_idx].add(-carry.admittance.error)
-        qd_ref = qd_d.at[x_idx].add(-carry.admittance.error_rate)
+        admittance, ev_ddot = admittance_step(ctrl, cstate.admittance, force_in, dt)
+        q_ref = q_d.at[x_idx].add(-cstate.admittance.error)
+        qd_ref = qd_d.at[x_idx].add(-cstate.admittance.error_rate)
         qdd_ref = qdd_d.at[x_idx].add(-ev_ddot)
 
     # 5. inner loop
     terms = dynamics_terms(brace, q, qd)
     f_tau = idc_generalized_force(ctrl, terms.mass, terms.bias, q, qd, q_ref, qd_ref, qdd_ref, filtered)
     tau = jnp.linalg.solve(terms.jacobian.T, f_tau)
+    info = ControlInfo(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
+                       force=force, theta_hat=rls.theta)
+    return info, ControllerState(qd, e_dot, filtered, admittance, rls)
+
+
+def make_policy(params: SimParams, scenario: Scenario):
+    """The controller as a stateful policy for an external plant (e.g. the MuJoCo twin).
+
+    Returns (initial controller state, policy) with
+    policy(q, qd, t, state) -> (tau (18,), state), jit-compiled; t (s) is a multiple of dt.
+    """
+    _check_scenario(scenario)
+
+    @jax.jit
+    def policy(q, qd, t, cstate):
+        k = jnp.round(t / scenario.dt).astype(jnp.int32)
+        info, cstate = controller_step(params, scenario, cstate, q, qd, k)
+        return info.tau, cstate
+
+    return controller_init(params, scenario), policy
+
+
+def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
+    brace, torso, _ = params
+    dt = scenario.dt
+    q, qd = carry.mech
+    info, cstate = controller_step(params, scenario, carry.controller, q, qd, k)
+    tau = info.tau
 
     # 6. plant
     if scenario.integrator == "semi_implicit_euler":
-        qdd = forward_dynamics_from_terms(terms, torso, q, qd, tau)
+        qdd = forward_dynamics_from_terms(info.terms, torso, q, qd, tau)
         qd_new = qd + dt * qdd
         mech_new = State(q + dt * qd_new, qd_new)
     else:
@@ -204,22 +257,25 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
     def keep(new, old):  # freeze everything once diverged
         return jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new, old)
 
-    new_carry = keep(
-        LoopState(mech_new, qdd, e_dot, filtered, admittance, rls, status), carry
-    )._replace(status=status)
+    new_carry = keep(LoopState(mech_new, cstate, status), carry)._replace(status=status)
     record = Trajectory(
-        t=t,
-        x=q[x_idx],
-        x_desired=q_d[x_idx],
-        x_virtual=q_ref[x_idx],
-        force=force,
-        theta_hat=rls.theta,
+        t=k * dt,
+        x=q[jnp.asarray(X_INDICES)],
+        x_desired=info.x_desired,
+        x_virtual=info.x_virtual,
+        force=info.force,
+        theta_hat=info.theta_hat,
         tau_abs_max=tau_abs,
         stroke_abs_max=stroke,
         status=status,
         full=(q, qd, qdd, tau) if scenario.record_full else (),
     )
     return new_carry, record
+
+
+def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
+    q0 = jnp.asarray(scenario.initial_offset, dtype=jnp.float64)
+    return LoopState(State(q0, jnp.zeros(18)), controller_init(params, scenario), jnp.asarray(STATUS_OK))
 
 
 @partial(jax.jit, static_argnames=("scenario",))

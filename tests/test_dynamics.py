@@ -125,6 +125,11 @@ def _rollout_gradient_check(brace, torso, rng, integrator, n_steps, modes):
 
 
 def test_check_grads_through_a_rollout(brace, torso, rng):
+    _rollout_gradient_check(brace, torso, rng, "semi_implicit_euler", 10, ["fwd"])
+
+
+@pytest.mark.slow
+def test_check_grads_through_a_rollout_reverse_mode(brace, torso, rng):
     _rollout_gradient_check(brace, torso, rng, "semi_implicit_euler", 10, ["rev"])
 
 
