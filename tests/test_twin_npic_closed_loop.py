@@ -17,7 +17,7 @@ def test_npic_closed_loop_on_mujoco_matches_our_plant(gains):
     controller, gain_sets, _ = jb.load_controller()
     k = gain_sets[gains]
     params = jb.SimParams(brace, torso, controller._replace(k1=k, k2=k, k3=k))
-    scenario = jb.Scenario(controller="npic", n_steps=800, dt=1e-3, integrator="rk4",
+    scenario = jb.Scenario(controller="npic", n_steps=1000, dt=1e-3, integrator="rk4",
                            move_duration=0.5, record_full=True)
     traj, metrics = jb.simulate(params, scenario)
     assert int(metrics.status) == jb.STATUS_OK
