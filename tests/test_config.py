@@ -5,7 +5,7 @@ import re
 import pytest
 
 import jaxbrace as jb
-from jaxbrace._config import DEFAULT_BRACE, DEFAULT_SCENARIO, DEFAULT_TORSO
+from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_TORSO
 
 BRACE_TEXT = DEFAULT_BRACE.read_text()
 TORSO_TEXT = DEFAULT_TORSO.read_text()
@@ -70,18 +70,6 @@ BRACE_CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", BRACE_CASES, ids=[c[0] for c in BRACE_CASES])
-def test_malformed_brace_configs_are_rejected(case, tmp_path):
-    _, edit, field, words = case
-    path = tmp_path / "brace.toml"
-    path.write_text(edit(BRACE_TEXT))
-    with pytest.raises(jb.ConfigError) as err:
-        jb.load_config(path)
-    message = str(err.value)
-    assert str(path) in message
-    assert field in message
-    assert words in message
-
 
 TORSO_CASES = [
     ("negative stiffness", lambda t: _sub(t, "[2758.34, 2758.34, 2758.34, 31.03", "[-2758.34, 2758.34, 2758.34, 31.03"),
@@ -90,15 +78,6 @@ TORSO_CASES = [
     ("unknown key", lambda t: t + "\nstiffnes = 1.0\n", "[torso].stiffnes", "unknown key"),
 ]
 
-
-@pytest.mark.parametrize("case", TORSO_CASES, ids=[c[0] for c in TORSO_CASES])
-def test_malformed_torso_configs_are_rejected(case, tmp_path):
-    _, edit, field, words = case
-    path = tmp_path / "torso.toml"
-    path.write_text(edit(TORSO_TEXT))
-    with pytest.raises(jb.ConfigError) as err:
-        jb.load_torso(path)
-    assert str(path) in str(err.value) and field in str(err.value) and words in str(err.value)
 
 
 SCENARIO_CASES = [
@@ -112,14 +91,36 @@ SCENARIO_CASES = [
 ]
 
 
-@pytest.mark.parametrize("case", SCENARIO_CASES, ids=[c[0] for c in SCENARIO_CASES])
-def test_malformed_scenario_configs_are_rejected(case, tmp_path):
+
+CONTROLLER_TEXT = DEFAULT_CONTROLLER.read_text()
+CONTROLLER_CASES = [
+    ("forgetting above one", lambda t: _sub(t, "forgetting = 0.999", "forgetting = 1.5"), "[rls].forgetting", "<= 1"),
+    ("zero desired mass", lambda t: _sub(t, "mass_kg = [50.0, 50.0, 50.0]", "mass_kg = [0.0, 50.0, 50.0]"),
+     "[impedance].mass_kg", "> 0"),
+    ("unknown section", lambda t: t + "\n[fic]\ngain = 1\n", "[fic]", "unknown section"),
+]
+
+# (loader, default text, case) for every malformed file
+ALL_CASES = (
+    [(jb.load_config, BRACE_TEXT, c) for c in BRACE_CASES]
+    + [(jb.load_torso, TORSO_TEXT, c) for c in TORSO_CASES]
+    + [(jb.load_scenario_dict, SCENARIO_TEXT, c) for c in SCENARIO_CASES]
+    + [(jb.load_controller, CONTROLLER_TEXT, c) for c in CONTROLLER_CASES]
+)
+
+
+@pytest.mark.parametrize("loader, text, case", ALL_CASES,
+                         ids=[f"{ld.__name__}: {c[0]}" for ld, _, c in ALL_CASES])
+def test_malformed_configs_are_rejected(loader, text, case, tmp_path):
     _, edit, field, words = case
-    path = tmp_path / "scenario.toml"
-    path.write_text(edit(SCENARIO_TEXT))
+    path = tmp_path / "config.toml"
+    path.write_text(edit(text))
     with pytest.raises(jb.ConfigError) as err:
-        jb.load_scenario_dict(path)
-    assert str(path) in str(err.value) and field in str(err.value) and words in str(err.value)
+        loader(path)
+    message = str(err.value)
+    assert str(path) in message, message
+    assert field in message, message
+    assert words in message, message
 
 
 def test_missing_file_is_named(tmp_path):
