@@ -240,7 +240,6 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     """
     import jax.numpy as jnp
 
-    from .._kinematics import leg_lengths
     from .._trajectory import cubic_trajectory
     from .simulate import get_state
 

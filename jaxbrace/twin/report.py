@@ -152,7 +152,7 @@ def _k_row(run):
 
 
 def fe_experiments(out_dir, quick=False):
-    brace, torso = load_config(), load_torso()
+    brace = load_config()
     shape, params = fe.TorsoShape(), fe.FEParams()
     timings = {}
     t0 = time.perf_counter()
