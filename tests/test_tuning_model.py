@@ -1,0 +1,64 @@
+"""Tuning on the full brace model (short horizons): gradients in both modes against
+finite differences, the re-wrapped rollout against the core's, and a patient batch with
+one diverging patient."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from tuning import config as C
+from tuning import losses, monte_carlo
+from tuning import objective as O
+from tuning import params as P
+
+N_STEPS = 200
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg = C.load()
+    base = jb.load_params()
+    spec = P.make_spec(base.controller, P.DEFAULT_SPEC, cfg["ranges"])
+    return cfg, base, spec
+
+
+def test_fwd_and_rev_gradients_match_finite_differences(setup):
+    cfg, base, spec = setup
+    sc = C.scenario(cfg, "npic", n_steps=N_STEPS)
+    f = O.make_objective(base, sc, spec, cfg)
+    u0 = P.to_unit(spec, P.get(spec, base.controller))
+    (l_rev, aux), g_rev = O.value_and_grad(f, "rev")(u0)
+    (l_fwd, _), g_fwd = O.value_and_grad(f, "fwd")(u0)
+    assert float(aux["n_diverged"]) == 0
+    np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-10)
+    loss = jax.jit(lambda u: f(u)[0])
+    h = 1e-5
+    for i in (0, 4, 8):  # K1, K2, K3 of rings B, C, D
+        e = jnp.zeros(9).at[i].set(h)
+        fd = (loss(u0 + e) - loss(u0 - e)) / (2 * h)
+        np.testing.assert_allclose(float(g_rev[i]), float(fd), rtol=1e-5, atol=1e-7)
+    # the checkpointed rollout gives the core's trajectory (same loss)
+    traj = jb.simulate_trajectory(base, sc)
+    ref = losses.total(losses.loss_terms(traj, base, sc, cfg["limits"]["pressure_kpa"]), cfg["loss"])
+    np.testing.assert_allclose(float(l_rev), float(ref), rtol=1e-12)
+
+
+def test_batch_with_a_diverging_patient_keeps_statistics_finite(setup):
+    cfg, base, _ = setup
+    sc = C.scenario(cfg, "npic", n_steps=300)
+    ev = O.BatchEvaluator(sc, cfg, chunk=4)
+    torsos = monte_carlo.sample_torsos(base.torso, 4, cfg)
+    # patient 2: a (non-physical) negative x stiffness beyond K_d makes the loop unstable
+    torsos = torsos._replace(stiffness=torsos.stiffness.at[2, :, 0].set(-1e5))
+    (loss, terms, m), s = monte_carlo.run(ev, base, torsos)
+    assert s["status_counts"]["diverged"] == 1 and s["diverged_patients"] == [2]
+    assert s["loss"]["n"] == 3
+    for group in ("terms", "metrics"):
+        for name, st in s[group].items():
+            assert np.all(np.isfinite(st["mean"])) and np.all(np.isfinite(st["p95"])), name
+    assert np.all(np.isfinite(loss))  # the frozen state keeps even the diverged one finite
+    # robust objective on the same batch: the divergence shows in the value, gradient finite
+    assert terms["diverged"].tolist() == [0.0, 0.0, 1.0, 0.0]

@@ -1,0 +1,370 @@
+"""Command line: `python -m tuning <job>`; `python -m tuning all` regenerates everything
+under results/tuning/ (figures, CSVs, summary.json, REPORT.md).
+
+Jobs: tune (gradient tuner vs CMA-ES vs the paper's gain sets, nominal patient),
+mc (Monte Carlo over patients), robust (expected-loss and CVaR tuning, held-out batch),
+sweep (torso stiffness x damping heat maps), landscape (gain grids, stability, K_d),
+pareto, report. Later jobs read the tuned gains from summary.json.
+"""
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import jaxbrace as jb
+
+from . import baselines, landscape, monte_carlo, pareto, report, sweeps
+from . import config as C
+from . import objective as O
+from . import params as P
+from .tuner import tune, _write_csv
+
+OUT = Path("results/tuning")
+JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "report")
+
+
+def _log(msg):
+    print(f"[tuning {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+class Ctx:
+    """Config, nominal parameters, cached evaluators (one compile each) and the summary."""
+
+    def __init__(self, cfg, out=OUT):
+        self.cfg, self.out = cfg, Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.base = jb.load_params()
+        _, self.gain_sets, _ = jb.load_controller()
+        self.spec = P.make_spec(self.base.controller, P.DEFAULT_SPEC, cfg["ranges"])
+        self._evals = {}
+        self.path = self.out / "summary.json"
+        self.summary = json.loads(self.path.read_text()) if self.path.exists() else {}
+
+    def scenario(self, controller="npic"):
+        return C.scenario(self.cfg, controller)
+
+    def evaluator(self, controller="npic", chunk=None):
+        key = (controller, chunk)
+        if key not in self._evals:
+            self._evals[key] = O.BatchEvaluator(self.scenario(controller), self.cfg, chunk)
+        return self._evals[key]
+
+    def tuned_ctrl(self, key="nominal"):
+        tuned = self.summary.get("tune", {}).get("gradient", {}).get("gains") if key == "nominal" \
+            else self.summary.get("robust", {}).get(key, {}).get("gains")
+        if tuned is None:
+            raise SystemExit(f"no tuned gains '{key}' in {self.path}: run `python -m tuning tune` first")
+        return P.set_(self.spec, self.base.controller, np.concatenate([tuned[n] for n in self.spec.names]))
+
+    def controllers(self):
+        """name -> (scenario controller, ControllerParams) for PIC, NPIC set 1/2, tuned."""
+        c = self.base.controller
+        out = {"PIC": ("pic", c),
+               "NPIC set 1": ("npic", P.with_gain_set(c, self.gain_sets["set1"])),
+               "NPIC set 2": ("npic", P.with_gain_set(c, self.gain_sets["set2"]))}
+        if "tune" in self.summary:
+            out["NPIC tuned"] = ("npic", self.tuned_ctrl())
+        return out
+
+    def save(self):
+        self.summary["config"] = self.cfg
+        self.path.write_text(json.dumps(self.summary, indent=1, default=_json))
+
+
+def _json(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(type(o))
+
+
+def _gains(spec, x):
+    x, i, out = np.asarray(x), 0, {}
+    for n, s in zip(spec.names, spec.sizes):
+        out[n] = x[i:i + s].round(6).tolist()
+        i += s
+    return out
+
+
+def _to_within(history, key_x, target):
+    for row in history:
+        if row["best_loss"] <= target:
+            return row[key_x]
+    return None
+
+
+def job_tune(ctx: Ctx, resume=False):
+    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
+    tc = cfg["tuner"]
+    u0 = P.to_unit(spec, P.get(spec, P.with_gain_set(base.controller, ctx.gain_sets["set1"])))
+    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg)
+    vg = O.value_and_grad(f, tc.get("grad_mode", "rev"))
+    t = time.perf_counter()
+    (l0, _), _ = vg(u0)
+    compile_grad = time.perf_counter() - t
+    _log(f"gradient ({tc.get('grad_mode', 'rev')}) compiled in {compile_grad:.1f} s; start loss {float(l0):.4f}")
+    ck = ctx.out / "checkpoints" / "tune_nominal.pkl"
+    ck.parent.mkdir(exist_ok=True)
+    if ck.exists() and not resume:
+        ck.unlink()
+    res = tune(vg, spec, np.asarray(u0), tc, log_path=ctx.out / "tune_gradient.csv", checkpoint=str(ck))
+    _log(f"gradient: best loss {res.best_loss:.4f} after {len(res.history)} iterations, "
+         f"{res.state.elapsed_s:.1f} s")
+    # CMA-ES on the same loss and the same wall time (compile excluded for both)
+    ev_pop = ctx.evaluator("npic", chunk=int(cfg["cma"]["popsize"]))
+    t = time.perf_counter()
+    ev_pop(O.broadcast(base, 1))
+    compile_cma = time.perf_counter() - t
+    cm = baselines.cma_es(ev_pop, base, spec, np.asarray(u0), cfg, max_rollouts=10**6,
+                          max_seconds=max(res.state.elapsed_s, 1.0))
+    _write_csv(ctx.out / "tune_cma.csv", cm["history"])
+    _log(f"CMA-ES: best loss {cm['best_loss']:.4f} after {cm['history'][-1]['rollouts']} rollouts")
+    sets = baselines.gain_set_losses(ev_pop, base, {"set1": ctx.gain_sets["set1"],
+                                                     "set2": ctx.gain_sets["set2"]})
+    best = min(res.best_loss, cm["best_loss"])
+    target = best + 0.01 * abs(best)
+    ctx.summary["tune"] = dict(
+        scenario=ctx.scenario("npic")._asdict(),
+        start="paper gain set 1",
+        gradient=dict(gains=_gains(spec, res.best_x), loss=res.best_loss,
+                      iterations=len(res.history), rollouts=len(res.history),
+                      seconds=res.state.elapsed_s, compile_s=compile_grad,
+                      backoffs=res.state.n_backoffs,
+                      rollouts_to_1pct=_to_within(res.history, "rollouts", target),
+                      seconds_to_1pct=_to_within(res.history, "time_s", target),
+                      final_terms={k: v for k, v in res.history[-1].items()
+                                   if k in ("position_mpe", "stiffness_mpe", "mass_mpe", "damping_mpe")}),
+        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"],
+                 rollouts=cm["history"][-1]["rollouts"], seconds=cm["history"][-1]["time_s"],
+                 compile_s=compile_cma,
+                 rollouts_to_1pct=_to_within(cm["history"], "rollouts", target),
+                 seconds_to_1pct=_to_within(cm["history"], "time_s", target)),
+        gain_sets=sets, best_loss_either=best)
+    # tuned gains on the same evaluator for the table
+    ctrl = P.set_(spec, base.controller, res.best_x)
+    loss, terms, m = ev_pop(O.broadcast(base._replace(controller=ctrl), 1))
+    ctx.summary["tune"]["gradient"]["eval"] = dict(
+        loss=float(loss[0]), terms={k: float(v[0]) for k, v in terms.items()},
+        position_mpe=np.asarray(m.position_mpe[0]).tolist(),
+        position_final_error_pct=np.asarray(m.position_final_error_pct[0]).tolist(),
+        stiffness_mpe=np.asarray(m.stiffness_mpe[0]).tolist(),
+        status=jb.STATUS_NAMES[int(m.status[0])])
+    ctx.save()
+    report.plot_tuning(ctx.out, res.history, cm["history"], sets, P.labels(spec))
+
+
+def job_mc(ctx: Ctx, n=None):
+    n = int(n or ctx.cfg["monte_carlo"]["n_patients"])
+    torsos = monte_carlo.sample_torsos(ctx.base.torso, n, ctx.cfg)
+    out, per = {}, {}
+    for name, (kind, ctrl) in ctx.controllers().items():
+        t = time.perf_counter()
+        (loss, terms, m), s = monte_carlo.run(ctx.evaluator(kind), ctx.base, torsos, ctrl)
+        s["seconds_incl_compile"] = time.perf_counter() - t
+        out[name], per[name] = s, dict(loss=loss, position_mpe=np.mean(m.position_mpe, -1),
+                                       stiffness_mpe=np.mean(m.stiffness_mpe, -1),
+                                       peak_pressure_kpa=np.max(m.peak_pressure_kpa, -1),
+                                       status=m.status)
+        _log(f"MC {name}: {s['status_counts']} in {s['seconds_incl_compile']:.1f} s")
+    ctx.summary["monte_carlo"] = dict(n_patients=n, seed=ctx.cfg["patients"]["seed"],
+                                      scenario=ctx.scenario()._asdict(), results=out)
+    ctx.save()
+    report.plot_mc(ctx.out, per)
+    rows = []
+    for name, d in per.items():
+        for i in range(n):
+            rows.append(dict(controller=name, patient=i, **{k: float(v[i]) for k, v in d.items()}))
+    _write_csv(ctx.out / "monte_carlo_patients.csv", rows)
+
+
+def job_robust(ctx: Ctx):
+    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
+    rc = cfg["robust"]
+    train = monte_carlo.sample_torsos(base.torso, int(rc["n_train"]), cfg)
+    held = monte_carlo.sample_torsos(base.torso, int(rc["n_heldout"]), cfg,
+                                     seed=cfg["patients"]["heldout_seed"])
+    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg, torsos=train)
+    vgw = O.value_and_grad(f, "rev")
+    u0 = np.asarray(P.to_unit(spec, P.get(spec, ctx.tuned_ctrl("nominal"))))  # warm start
+    tc = dict(cfg["tuner"], max_iters=int(rc["max_iters"]))
+    out = {}
+    for risk in ("mean", "cvar"):
+        w = O.risk_weights(int(rc["n_train"]), risk, float(rc["cvar_alpha"]))
+        t = time.perf_counter()
+        res = tune(lambda u: vgw(u, w), spec, u0, tc, log_path=ctx.out / f"robust_{risk}.csv")
+        out[risk] = dict(gains=_gains(spec, res.best_x), train_loss=res.best_loss,
+                         iterations=len(res.history), seconds_incl_compile=time.perf_counter() - t)
+        _log(f"robust {risk}: train loss {res.best_loss:.4f}")
+    ctx.summary["robust"] = out
+    ev = ctx.evaluator("npic")
+    table = {}
+    cands = {"NPIC set 1": P.with_gain_set(base.controller, ctx.gain_sets["set1"]),
+             "NPIC set 2": P.with_gain_set(base.controller, ctx.gain_sets["set2"]),
+             "tuned nominal": ctx.tuned_ctrl("nominal"),
+             "tuned mean": ctx.tuned_ctrl("mean"), "tuned CVaR90": ctx.tuned_ctrl("cvar")}
+    alpha = float(rc["cvar_alpha"])
+    for name, ctrl in cands.items():
+        for split, torsos in (("train", train), ("heldout", held)):
+            (loss, terms, m), s = monte_carlo.run(ev, base, torsos, ctrl)
+            ok = m.status != jb.STATUS_DIVERGED
+            pen = np.where(ok, loss, np.nan)
+            table.setdefault(name, {})[split] = dict(
+                mean_loss=float(np.mean(loss)), cvar90_loss=float(np.mean(np.sort(loss)[-max(1, int(round((1 - alpha) * len(loss)))):])),
+                n_diverged=int(np.sum(~ok)), mean_loss_ok=float(np.nanmean(pen)) if ok.any() else None,
+                position_mpe_mean=float(np.mean(np.asarray(m.position_mpe)[ok])) if ok.any() else None,
+                stiffness_mpe_mean=float(np.mean(np.asarray(m.stiffness_mpe)[ok])) if ok.any() else None)
+    ctx.summary["robust"]["evaluation"] = table
+    ctx.summary["robust"]["n_train"], ctx.summary["robust"]["n_heldout"] = int(rc["n_train"]), int(rc["n_heldout"])
+    ctx.save()
+
+
+def job_sweep(ctx: Ctx, n=20):
+    ks = np.linspace(1000.0, 6000.0, n)
+    cs = np.linspace(20.0, 400.0, n)
+    res = {}
+    for name in ("PIC", "NPIC set 1"):
+        kind, ctrl = ctx.controllers()[name]
+        t = time.perf_counter()
+        res[name] = sweeps.sweep(ctx.evaluator(kind), ctx.base, ks, cs, ctrl)
+        _log(f"sweep {name}: {n}x{n} in {time.perf_counter() - t:.1f} s")
+    np.savez(ctx.out / "sweep.npz", **{f"{k}|{f}": v for k, d in res.items() for f, v in d.items()})
+    ctx.summary["sweep"] = {name: dict(
+        grid=f"{n}x{n}", stiffness_n_per_m=[ks[0], ks[-1]], damping_ns_per_m=[cs[0], cs[-1]],
+        position_mpe_range=[float(np.min(d["position_mpe"])), float(np.max(d["position_mpe"]))],
+        final_error_range=[float(np.min(d["position_final_error_pct"])), float(np.max(d["position_final_error_pct"]))],
+        impedance_mpe_range=[float(np.min(d["impedance_mpe"])), float(np.max(d["impedance_mpe"]))],
+        n_diverged=int(np.sum(d["status"] == jb.STATUS_DIVERGED)))
+        for name, d in res.items()}
+    ctx.save()
+    report.plot_sweep(ctx.out, res)
+
+
+def job_landscape(ctx: Ctx):
+    ev = ctx.evaluator("npic")
+    base = ctx.base
+    ks = np.round(np.concatenate([np.linspace(-2.0, 2.0, 41), [5.0, 20.0, 100.0, 400.0]]), 6)
+    t = time.perf_counter()
+    tied = landscape.tied(ev, base, ks)
+    vals = np.linspace(-1.5, 1.5, 13)
+    pr = landscape.pairs(ev, base, vals)
+    kds = np.geomspace(500.0, 1e5, 16)
+    kd = {"PIC": landscape.desired_stiffness(ctx.evaluator("pic"), base, kds),
+          "NPIC set 1": landscape.desired_stiffness(ev, base, kds, ctx.controllers()["NPIC set 1"][1])}
+    _log(f"landscape in {time.perf_counter() - t:.1f} s")
+    lo, hi = landscape.stable_interval(ks, tied["status"])
+    ok = tied["status"] != jb.STATUS_DIVERGED
+    fin = tied["position_final_error_pct"].mean(-1)
+    mpe = tied["position_mpe"].mean(-1)
+    np.savez(ctx.out / "landscape.npz", **{f"tied|{k}": v for k, v in tied.items()},
+             **{f"pairs|{p}|{k}": v for p, d in pr.items() if p != "values" for k, v in d.items()},
+             pair_values=vals, **{f"kd|{c}|{k}": v for c, d in kd.items() for k, v in d.items()})
+    _write_csv(ctx.out / "landscape_tied.csv", [dict(
+        k=float(k), status=jb.STATUS_NAMES[int(s)], position_mpe=float(a), final_error_pct=float(b),
+        stiffness_mpe=float(c), impedance_mpe=float(d), peak_pressure_kpa=float(e))
+        for k, s, a, b, c, d, e in zip(ks, tied["status"], mpe, fin, tied["stiffness_mpe"].mean(-1),
+                                       tied["impedance_mpe"].mean(-1), tied["peak_pressure_kpa"].max(-1))])
+    _write_csv(ctx.out / "landscape_kd.csv", [dict(
+        controller=c, kd=float(x), steady_state_pct=float(ss), status=jb.STATUS_NAMES[int(s)],
+        final_error_pct=float(fe), position_mpe=float(pm), peak_force_n=float(pf), peak_pressure_kpa=float(pp))
+        for c, d in kd.items() for x, ss, s, fe, pm, pf, pp in zip(
+            d["kd"], d["steady_state_pct"], d["status"], d["position_final_error_pct"].mean(-1),
+            d["position_mpe"].mean(-1), d["peak_force"].max(-1), d["peak_pressure_kpa"].max(-1))])
+    ctx.summary["landscape"] = dict(
+        tied_stable_interval=[lo, hi],
+        tied_grid=[float(ks[0]), float(ks[40]), 41], tied_extra=ks[41:].tolist(),
+        tied_status={str(k): jb.STATUS_NAMES[int(s)] for k, s in zip(ks, tied["status"])},
+        tied_final_error_pct_over_stable=[float(np.min(fin[ok])), float(np.max(fin[ok]))],
+        tied_position_mpe_over_stable=[float(np.min(mpe[ok])), float(np.max(mpe[ok]))],
+        tied_stiffness_mpe_over_stable=[float(np.min(tied["stiffness_mpe"].mean(-1)[ok])),
+                                        float(np.max(tied["stiffness_mpe"].mean(-1)[ok]))],
+        pairs_n_diverged={p: int(np.sum(d["status"] == jb.STATUS_DIVERGED)) for p, d in pr.items() if p != "values"},
+        pairs_grid=[float(vals[0]), float(vals[-1]), len(vals)],
+        kd={c: dict(kd=d["kd"].round(2).tolist(), steady_state_pct=d["steady_state_pct"].round(3).tolist(),
+                    final_error_pct=d["position_final_error_pct"].mean(-1).round(3).tolist(),
+                    peak_pressure_kpa=d["peak_pressure_kpa"].max(-1).round(2).tolist(),
+                    status=[jb.STATUS_NAMES[int(s)] for s in d["status"]]) for c, d in kd.items()})
+    ctx.save()
+    report.plot_landscape(ctx.out, tied, pr, kd)
+
+
+def job_pareto(ctx: Ctx):
+    lz = np.load(ctx.out / "landscape.npz")
+    xs, ys, labels = [], [], []
+    ok_t = lz["tied|status"] != jb.STATUS_DIVERGED
+    xs += list(lz["tied|position_mpe"].mean(-1)[ok_t])
+    ys += list(lz["tied|impedance_mpe"].mean(-1)[ok_t])
+    labels += [f"tied k={k:g}" for k in lz["tied|k"][ok_t]]
+    for p in ("k1-k2", "k1-k3", "k2-k3"):
+        st = lz[f"pairs|{p}|status"].ravel()
+        ok = st != jb.STATUS_DIVERGED
+        xs += list(lz[f"pairs|{p}|position_mpe"].reshape(-1, 3).mean(-1)[ok])
+        ys += list(lz[f"pairs|{p}|impedance_mpe"].reshape(-1, 3).mean(-1)[ok])
+        labels += [f"{p} grid"] * int(ok.sum())
+    ev = ctx.evaluator("npic")
+    points = {}
+    for name, (kind, ctrl) in ctx.controllers().items():
+        if kind != "npic":
+            continue
+        loss, terms, m = ev(O.broadcast(ctx.base._replace(controller=ctrl), 1))
+        imp = float(np.mean((m.mass_mpe + m.damping_mpe + m.stiffness_mpe) / 3))
+        points[name] = dict(position_mpe=float(np.mean(m.position_mpe)), impedance_mpe=imp,
+                            status=jb.STATUS_NAMES[int(m.status[0])])
+        if int(m.status[0]) != jb.STATUS_DIVERGED:
+            xs.append(points[name]["position_mpe"]), ys.append(imp), labels.append(name)
+    xs, ys = np.asarray(xs), np.asarray(ys)
+    front = pareto.nondominated(xs, ys)
+    w = np.linspace(0, 1, 11)
+    picks = pareto.weight_sweep(xs, ys, w)
+    kt, kd = float(ctx.base.torso.stiffness[0, 0]), float(ctx.base.controller.desired_stiffness[0])
+    meets = [labels[i] for i in range(len(xs)) if xs[i] < 4.0 and ys[i] < 1.0]
+    ctx.summary["pareto"] = dict(
+        n_points=int(len(xs)), front=[dict(label=labels[i], position_mpe=float(xs[i]),
+                                           impedance_mpe=float(ys[i])) for i in front],
+        weight_sweep=[dict(w_position=float(a), label=labels[i], position_mpe=float(xs[i]),
+                           impedance_mpe=float(ys[i])) for a, i in zip(w, picks)],
+        paper_points=points, steady_state_final_error_pct=100 * kt / (kt + kd),
+        meets_design_criteria=meets)
+    ctx.save()
+    report.plot_pareto(ctx.out, xs, ys, front, picks, points, 100 * kt / (kt + kd))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.splitlines()[0])
+    ap.add_argument("job", choices=JOBS + ("all",))
+    ap.add_argument("--config", default=None, help="tuning config TOML (default tuning/config.toml)")
+    ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--resume", action="store_true", help="tune: resume from the checkpoint")
+    ap.add_argument("--patients", type=int, default=None, help="mc: number of patients")
+    args = ap.parse_args(argv)
+    ctx = Ctx(C.load(args.config), args.out)
+    jobs = JOBS if args.job == "all" else (args.job,)
+    t_all = time.perf_counter()
+    for job in jobs:
+        t = time.perf_counter()
+        _log(f"job {job} ...")
+        if job == "tune":
+            job_tune(ctx, resume=args.resume)
+        elif job == "mc":
+            job_mc(ctx, args.patients)
+        elif job == "report":
+            report.write_report(ctx.out, ctx.summary)
+        else:
+            globals()[f"job_{job}"](ctx)
+        ctx.summary.setdefault("runtimes_s", {})[job] = round(time.perf_counter() - t, 1)
+        ctx.save()
+        _log(f"job {job} done in {time.perf_counter() - t:.1f} s")
+    if args.job == "all":
+        ctx.summary["runtimes_s"]["all"] = round(time.perf_counter() - t_all, 1)
+        ctx.save()
+        report.write_report(ctx.out, ctx.summary)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,84 @@
+"""Vectorised Monte Carlo over patients.
+
+Patients differ in their torso's x stiffness, damping and mass per ring (the other
+DOFs keep the configured torso): stiffness ~ N(2758.34, 361.22) N/m (paper ref [13])
+and damping, mass ~ N(nominal, (cv * nominal)^2), each truncated to positive values,
+independent per ring, from a fixed seed. Rollouts run through a BatchEvaluator
+(vmapped, fixed chunk). Statistics are over the patients whose run did not diverge;
+diverged patients are counted and listed, never averaged in.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxbrace as jb
+
+from .objective import broadcast
+
+STAT_METRICS = ("position_mpe", "position_final_error_pct", "position_rms_mm", "mass_mpe",
+                "damping_mpe", "stiffness_mpe", "stiffness_final", "peak_force",
+                "peak_pressure_kpa", "peak_actuator_force", "peak_stroke_mm")
+
+
+def _trunc_normal(key, mean, std, shape):
+    """N(mean, std^2) truncated to > 0."""
+    lower = -mean / std
+    return mean + std * jax.random.truncated_normal(key, lower, np.inf, shape, dtype=jnp.float64)
+
+
+def sample_torsos(torso: jb.Torso, n: int, cfg: dict, seed: int | None = None) -> jb.Torso:
+    """A Torso with a leading patient axis (n, 3, 6); x column sampled (see module doc)."""
+    pc = cfg["patients"]
+    key = jax.random.PRNGKey(int(pc["seed"] if seed is None else seed))
+    ks, kc, km = jax.random.split(key, 3)
+    stiff = _trunc_normal(ks, pc["stiffness_mean"], pc["stiffness_std"], (n, 3))
+    c0, m0 = torso.damping[:, 0], torso.mass[:, 0]
+    damp = _trunc_normal(kc, c0, pc["damping_cv"] * c0, (n, 3))
+    mass = _trunc_normal(km, m0, pc["mass_cv"] * m0, (n, 3))
+    batch = broadcast(torso, n)
+    return batch._replace(stiffness=batch.stiffness.at[:, :, 0].set(stiff),
+                          damping=batch.damping.at[:, :, 0].set(damp),
+                          mass=batch.mass.at[:, :, 0].set(mass))
+
+
+def patient_params(base: jb.SimParams, torsos: jb.Torso, ctrl: jb.ControllerParams | None = None):
+    """SimParams with a leading patient axis: the same brace and controller for everyone."""
+    n = torsos.stiffness.shape[0]
+    ctrl = base.controller if ctrl is None else ctrl
+    return jb.SimParams(broadcast(base.brace, n), torsos, broadcast(ctrl, n))
+
+
+def statistics(values: np.ndarray, ok: np.ndarray) -> dict:
+    """mean, std, p5/p50/p95 and a 95 % CI of the mean (normal approx.) over ok patients.
+
+    values (n,) or (n, 3) per ring; ring axis kept.
+    """
+    v = np.asarray(values, float)[np.asarray(ok, bool)]
+    if v.shape[0] == 0:
+        return dict(n=0)
+    mean, std = v.mean(0), v.std(0, ddof=1) if v.shape[0] > 1 else np.zeros(v.shape[1:])
+    half = 1.96 * std / np.sqrt(v.shape[0])
+    p5, p50, p95 = np.percentile(v, [5, 50, 95], axis=0)
+    tl = lambda a: np.round(np.asarray(a, float), 6).tolist()
+    return dict(n=int(v.shape[0]), mean=tl(mean), std=tl(std), p5=tl(p5), p50=tl(p50),
+                p95=tl(p95), ci95=[tl(mean - half), tl(mean + half)])
+
+
+def summarise(loss, terms, metrics) -> dict:
+    """Counts per status and statistics of the loss, its terms and the Metrics."""
+    status = np.asarray(metrics.status)
+    ok = status != jb.STATUS_DIVERGED
+    out = dict(n_patients=int(status.size),
+               status_counts={jb.STATUS_NAMES[s]: int(np.sum(status == s)) for s in jb.STATUS_NAMES},
+               diverged_patients=np.flatnonzero(~ok).tolist())
+    out["loss"] = statistics(loss, ok)
+    out["terms"] = {k: statistics(v, ok) for k, v in terms.items() if k != "diverged"}
+    out["metrics"] = {k: statistics(getattr(metrics, k), ok) for k in STAT_METRICS}
+    return out
+
+
+def run(evaluator, base: jb.SimParams, torsos: jb.Torso, ctrl=None):
+    """(loss, terms, metrics) per patient as numpy, and their summary."""
+    loss, terms, metrics = evaluator(patient_params(base, torsos, ctrl))
+    return (loss, terms, metrics), summarise(loss, terms, metrics)

@@ -1,0 +1,132 @@
+"""Objectives for the optimisers and batched evaluation of many parameter sets.
+
+`make_objective` gives f(u) -> (loss, aux) on the normalised tuned vector u, for the
+nominal patient or a batch of patients (risk "mean" = expected loss, "cvar" = CVaR).
+`BatchEvaluator` evaluates any stack of SimParams (gains, torsos, impedances varied
+together) in vmapped chunks of fixed size, so one compile serves every batch.
+"""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxbrace as jb
+
+from . import losses
+from . import params as P
+from .rollout import rollout
+
+
+def _one(params, scenario, pressure_kpa, remat=True):
+    traj = rollout(params, scenario, remat=remat)
+    disp_x = jnp.asarray(scenario.displacement)[jnp.asarray(jb.X_INDICES)]
+    return (losses.loss_terms(traj, params, scenario, pressure_kpa),
+            jb.compute_metrics(traj, params.controller, disp_x))
+
+
+def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg: dict,
+                   torsos=None, risk: str = "mean", remat: bool = True):
+    """f(u) -> (loss, aux). torsos: a Torso with a leading patient axis, or None (nominal).
+
+    aux: dict of the loss terms (mean over patients), 'n_diverged', 'loss_per_patient'.
+    With a batch, f(u, patient_weights) weighs the sorted per-patient losses instead
+    (one compiled function serves the mean and CVaR; see `risk_weights`).
+    """
+    weights = cfg["loss"]
+    p_max = cfg["limits"]["pressure_kpa"]
+
+    def per_patient(torso, u):
+        ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
+        terms, _ = _one(jb.SimParams(base.brace, torso, ctrl), scenario, p_max, remat)
+        return losses.total(terms, weights), terms
+
+    def f(u, patient_weights=None):
+        if torsos is None:
+            loss, terms = per_patient(base.torso, u)
+            return loss, dict(terms, n_diverged=terms["diverged"], loss_per_patient=loss[None])
+        per, terms = jax.vmap(per_patient, in_axes=(0, None))(torsos, u)
+        if patient_weights is not None:  # weights on the sorted losses (mean, CVaR, ...)
+            loss = jnp.sum(jnp.sort(per) * patient_weights)
+        elif risk == "cvar":
+            loss = losses.cvar(per, cfg.get("robust", {}).get("cvar_alpha", 0.9))
+        else:
+            loss = jnp.mean(per)
+        aux = {k: jnp.mean(v) for k, v in terms.items()}
+        aux["n_diverged"] = jnp.sum(terms["diverged"])
+        aux["loss_per_patient"] = per
+        return loss, aux
+
+    return f
+
+
+def risk_weights(n: int, risk: str, alpha: float = 0.9) -> jnp.ndarray:
+    """Weights on ascending-sorted losses: 'mean' 1/n each, 'cvar' 1/k on the worst k."""
+    if risk == "mean":
+        return jnp.full(n, 1.0 / n)
+    if risk == "cvar":
+        k = max(1, int(round((1.0 - alpha) * n)))
+        return jnp.concatenate([jnp.zeros(n - k), jnp.full(k, 1.0 / k)])
+    raise ValueError(f"risk {risk!r}: expected 'mean' or 'cvar'")
+
+
+def value_and_grad(f, mode: str = "rev"):
+    """jit-ed u -> ((loss, aux), grad) by reverse (jax.value_and_grad) or forward mode
+    (jax.jacfwd, one tangent per parameter)."""
+    if mode == "rev":
+        return jax.jit(jax.value_and_grad(f, has_aux=True))
+    if mode == "fwd":
+        def with_value(v, *args):
+            loss, aux = f(v, *args)
+            return loss, (loss, aux)
+
+        def vg(u, *args):
+            g, (loss, aux) = jax.jacfwd(with_value, has_aux=True)(u, *args)
+            return (loss, aux), g
+        return jax.jit(vg)
+    raise ValueError(f"grad_mode {mode!r}: expected 'rev' or 'fwd'")
+
+
+def stack(items):
+    """Stack a list of pytrees along a new leading axis."""
+    return jax.tree.map(lambda *a: jnp.stack(a), *items)
+
+
+def broadcast(params, n):
+    return jax.tree.map(lambda a: jnp.broadcast_to(a, (n,) + jnp.shape(a)), params)
+
+
+class BatchEvaluator:
+    """Loss terms, total loss and Metrics of a batch of SimParams, in fixed-size chunks.
+
+    One instance per (scenario, cfg); the vmapped rollout is compiled once, on the first
+    call, and reused for every later batch of any size.
+    """
+
+    def __init__(self, scenario: jb.Scenario, cfg: dict, chunk: int | None = None):
+        self.scenario = scenario
+        self.cfg = cfg
+        self.chunk = int(chunk or cfg.get("monte_carlo", {}).get("chunk", 50))
+        p_max = cfg["limits"]["pressure_kpa"]
+        weights = cfg["loss"]
+
+        def one(params):
+            terms, metrics = _one(params, scenario, p_max, remat=False)
+            return losses.total(terms, weights), terms, metrics
+
+        self._fn = jax.jit(jax.vmap(one))
+        self.rollouts = 0
+
+    def __call__(self, batch) -> tuple:
+        """batch: SimParams with a leading axis of any size n -> (loss (n,), terms, metrics)
+        as numpy arrays."""
+        n = jax.tree.leaves(batch)[0].shape[0]
+        outs = []
+        for s in range(0, n, self.chunk):
+            idx = np.minimum(np.arange(s, s + self.chunk), n - 1)  # pad with the last one
+            part = jax.tree.map(lambda a: a[idx], batch)
+            outs.append(jax.device_get(self._fn(part)))
+        self.rollouts += n
+        out = jax.tree.map(lambda *a: np.concatenate(a)[:n], *outs)
+        return out

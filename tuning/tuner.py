@@ -1,0 +1,149 @@
+"""Gradient tuner: optax over the normalised tuned vector u in [0, 1]^n.
+
+One iteration: (loss, grad) at u by reverse mode (jax.checkpoint-ed scan) or forward
+mode (jax.jacfwd); if the rollout diverged or anything is non-finite, go back to the
+best u so far and scale the learning rate by `backoff` (no crash, no NaN in the
+optimiser state); otherwise clip the gradient norm, take an optax step and project
+onto [0, 1]^n (the allowed ranges). Early stop after `patience` iterations without a
+relative improvement of `rel_tol`. Every iteration is a CSV row (loss, terms, gains,
+wall time, rollouts) and, with `checkpoint`, a pickle from which a killed run resumes
+to the same result (the state is the whole of what the next step depends on).
+"""
+
+import csv
+import os
+import pickle
+import sys
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from . import params as P
+
+OPTIMIZERS = {"adam": optax.adam, "sgd": optax.sgd, "adabelief": optax.adabelief}
+
+
+class TunerState(NamedTuple):
+    u: np.ndarray  # current normalised parameters
+    opt_state: object
+    iteration: int
+    best_loss: float
+    best_u: np.ndarray
+    since_best: int  # iterations without relative improvement
+    lr_scale: float
+    n_backoffs: int
+    elapsed_s: float  # wall time of the iterations so far (not of compiles before them)
+    done: bool
+
+
+class TuneResult(NamedTuple):
+    best_u: np.ndarray
+    best_x: np.ndarray  # physical values
+    best_loss: float
+    history: list  # one dict per iteration
+    state: TunerState
+
+
+def _optimizer(cfg):
+    name = cfg.get("optimizer", "adam")
+    if name not in OPTIMIZERS:
+        raise ValueError(f"[tuner].optimizer {name!r}: expected one of {tuple(OPTIMIZERS)}")
+    return optax.inject_hyperparams(OPTIMIZERS[name], hyperparam_dtype=jnp.float64)(
+        learning_rate=float(cfg["learning_rate"]))
+
+
+def _bar(i, n, loss, width=24):
+    done = int(width * i / max(n, 1))
+    sys.stderr.write(f"\r  [{'#' * done}{'.' * (width - done)}] {i}/{n} loss {loss:.6g}")
+    sys.stderr.flush()
+
+
+def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progress=True,
+         stop_after=None) -> TuneResult:
+    """Minimise with `vg(u) -> ((loss, aux), grad)` from u0.
+
+    cfg: the [tuner] section. checkpoint: path of the pickle to resume from / write to.
+    stop_after: stop (as if killed) after this many iterations of this call (tests).
+    """
+    opt = _optimizer(cfg)
+    clip = float(cfg.get("clip_norm", 1.0))
+    max_iters = int(cfg["max_iters"])
+    u0 = np.clip(np.asarray(u0, float), 0.0, 1.0)
+    history = []
+    if checkpoint and os.path.exists(checkpoint):
+        with open(checkpoint, "rb") as f:
+            saved = pickle.load(f)
+        state, history = saved["state"], saved["history"]
+    else:
+        state = TunerState(u0, opt.init(jnp.asarray(u0)), 0, np.inf, u0, 0, 1.0, 0, 0.0, False)
+    labels = P.labels(spec)
+    calls = 0
+    while not state.done and state.iteration < max_iters:
+        if stop_after is not None and calls >= stop_after:
+            break
+        t0 = time.perf_counter()
+        (loss, aux), grad = vg(jnp.asarray(state.u))
+        loss, grad = float(loss), np.asarray(grad)
+        n_div = float(aux["n_diverged"])
+        ok = np.isfinite(loss) and np.all(np.isfinite(grad)) and n_div == 0
+        u_eval = state.u
+        if ok:
+            improved = loss < state.best_loss * (1 - float(cfg.get("rel_tol", 1e-4))) \
+                if np.isfinite(state.best_loss) else True
+            best_loss, best_u = (loss, u_eval) if loss < state.best_loss else (state.best_loss, state.best_u)
+            since = 0 if improved else state.since_best + 1
+            g = jnp.asarray(grad)
+            gnorm = float(jnp.linalg.norm(g))
+            g = g * jnp.minimum(1.0, clip / jnp.maximum(gnorm, 1e-300))
+            opt_state = state.opt_state
+            opt_state.hyperparams["learning_rate"] = jnp.asarray(
+                float(cfg["learning_rate"]) * state.lr_scale)
+            upd, opt_state = opt.update(g, opt_state, jnp.asarray(state.u))
+            u_new = np.asarray(optax.projections.projection_box(
+                optax.apply_updates(jnp.asarray(state.u), upd), 0.0, 1.0))
+            state = state._replace(u=u_new, opt_state=opt_state, best_loss=best_loss,
+                                   best_u=best_u, since_best=since)
+        else:  # back off: return to the best point with a smaller step
+            gnorm = float("nan")
+            back = state.best_u if np.isfinite(state.best_loss) else u0
+            state = state._replace(u=back, lr_scale=state.lr_scale * float(cfg.get("backoff", 0.5)),
+                                   n_backoffs=state.n_backoffs + 1,
+                                   since_best=state.since_best + 1)
+        dt = time.perf_counter() - t0
+        it = state.iteration + 1
+        done = state.since_best >= int(cfg.get("patience", 8)) or state.lr_scale < 1e-3
+        state = state._replace(iteration=it, elapsed_s=state.elapsed_s + dt, done=done)
+        row = dict(iteration=it, loss=loss, best_loss=state.best_loss, grad_norm=gnorm,
+                   lr=float(cfg["learning_rate"]) * state.lr_scale, diverged=n_div, ok=int(ok),
+                   time_s=state.elapsed_s, rollouts=it * int(np.size(aux["loss_per_patient"])))
+        row.update({k: float(v) for k, v in aux.items() if np.ndim(v) == 0 and k != "n_diverged"})
+        row.update(dict(zip(labels, np.asarray(P.to_physical(spec, u_eval)).tolist())))
+        history.append(row)
+        if log_path:
+            _write_csv(log_path, history)
+        if checkpoint:
+            tmp = checkpoint + ".tmp"
+            with open(tmp, "wb") as f:
+                pickle.dump(dict(state=jax.device_get(state), history=history), f)
+            os.replace(tmp, checkpoint)
+        if progress:
+            _bar(it, max_iters, loss)
+        calls += 1
+    if progress:
+        sys.stderr.write("\n")
+    best_x = np.asarray(P.to_physical(spec, jnp.asarray(state.best_u)))
+    return TuneResult(np.asarray(state.best_u), best_x, float(state.best_loss), history, state)
+
+
+def _write_csv(path, rows):
+    keys = list(rows[0].keys())
+    for r in rows[1:]:
+        keys += [k for k in r if k not in keys]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
