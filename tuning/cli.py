@@ -25,7 +25,7 @@ from . import params as P
 from .tuner import tune, _write_csv
 
 OUT = Path("results/tuning")
-JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "report")
+JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "report")
 
 
 def _log(msg):
@@ -121,8 +121,11 @@ def job_tune(ctx: Ctx, resume=False):
     t = time.perf_counter()
     ev_pop(O.broadcast(base, 1))
     compile_cma = time.perf_counter() - t
+    factor = float(cfg["cma"].get("time_factor", 1.0))
     cm = baselines.cma_es(ev_pop, base, spec, np.asarray(u0), cfg, max_rollouts=10**6,
-                          max_seconds=max(res.state.elapsed_s, 1.0))
+                          max_seconds=max(factor * res.state.elapsed_s, 1.0))
+    same_time = [r for r in cm["history"] if r["time_s"] <= res.state.elapsed_s]
+    cma_at_equal_time = same_time[-1]["best_loss"] if same_time else float("nan")
     _write_csv(ctx.out / "tune_cma.csv", cm["history"])
     _log(f"CMA-ES: best loss {cm['best_loss']:.4f} after {cm['history'][-1]['rollouts']} rollouts")
     sets = baselines.gain_set_losses(ev_pop, base, {"set1": ctx.gain_sets["set1"],
@@ -140,7 +143,8 @@ def job_tune(ctx: Ctx, resume=False):
                       seconds_to_1pct=_to_within(res.history, "time_s", target),
                       final_terms={k: v for k, v in res.history[-1].items()
                                    if k in ("position_mpe", "stiffness_mpe", "mass_mpe", "damping_mpe")}),
-        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"],
+        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"], time_factor=factor,
+                 best_loss_at_gradient_wall_time=cma_at_equal_time,
                  rollouts=cm["history"][-1]["rollouts"], seconds=cm["history"][-1]["time_s"],
                  compile_s=compile_cma,
                  rollouts_to_1pct=_to_within(cm["history"], "rollouts", target),
@@ -184,6 +188,7 @@ def job_mc(ctx: Ctx, n=None):
 
 
 def job_robust(ctx: Ctx):
+    import jax
     cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
     rc = cfg["robust"]
     train = monte_carlo.sample_torsos(base.torso, int(rc["n_train"]), cfg)
@@ -192,7 +197,8 @@ def job_robust(ctx: Ctx):
     f = O.make_objective(base, ctx.scenario("npic"), spec, cfg, torsos=train)
     vgw = O.value_and_grad(f, "rev")
     u0 = np.asarray(P.to_unit(spec, P.get(spec, ctx.tuned_ctrl("nominal"))))  # warm start
-    tc = dict(cfg["tuner"], max_iters=int(rc["max_iters"]))
+    tc = dict(cfg["tuner"], max_iters=int(rc["max_iters"]),
+              learning_rate=float(rc.get("learning_rate", cfg["tuner"]["learning_rate"])))
     out = {}
     for risk in ("mean", "cvar"):
         w = O.risk_weights(int(rc["n_train"]), risk, float(rc["cvar_alpha"]))
@@ -209,16 +215,28 @@ def job_robust(ctx: Ctx):
              "tuned nominal": ctx.tuned_ctrl("nominal"),
              "tuned mean": ctx.tuned_ctrl("mean"), "tuned CVaR90": ctx.tuned_ctrl("cvar")}
     alpha = float(rc["cvar_alpha"])
-    for name, ctrl in cands.items():
-        for split, torsos in (("train", train), ("heldout", held)):
-            (loss, terms, m), s = monte_carlo.run(ev, base, torsos, ctrl)
-            ok = m.status != jb.STATUS_DIVERGED
-            pen = np.where(ok, loss, np.nan)
+    # every candidate on train + held-out patients in one batch (no padding per split)
+    nt, nh = int(rc["n_train"]), int(rc["n_heldout"])
+    both = jax.tree.map(lambda a, b: np.concatenate([a, b]), train, held)
+    batch = jax.tree.map(lambda *a: np.concatenate(a),
+                         *[monte_carlo.patient_params(base, both, c) for c in cands.values()])
+    loss_all, _, m_all = ev(batch)
+    for j, name in enumerate(cands):
+        for split, sl in (("train", slice(0, nt)), ("heldout", slice(nt, nt + nh))):
+            off = j * (nt + nh)
+            idx = np.arange(off + sl.start, off + sl.stop)
+            loss = loss_all[idx]
+            st = np.asarray(m_all.status)[idx]
+            ok = st != jb.STATUS_DIVERGED
+            k = max(1, int(round((1 - alpha) * len(loss))))
+            pm = np.asarray(m_all.position_mpe)[idx][ok]
+            sm = np.asarray(m_all.stiffness_mpe)[idx][ok]
             table.setdefault(name, {})[split] = dict(
-                mean_loss=float(np.mean(loss)), cvar90_loss=float(np.mean(np.sort(loss)[-max(1, int(round((1 - alpha) * len(loss)))):])),
-                n_diverged=int(np.sum(~ok)), mean_loss_ok=float(np.nanmean(pen)) if ok.any() else None,
-                position_mpe_mean=float(np.mean(np.asarray(m.position_mpe)[ok])) if ok.any() else None,
-                stiffness_mpe_mean=float(np.mean(np.asarray(m.stiffness_mpe)[ok])) if ok.any() else None)
+                n=int(len(loss)), mean_loss=float(np.mean(loss)),
+                cvar90_loss=float(np.mean(np.sort(loss)[-k:])), n_diverged=int(np.sum(~ok)),
+                mean_loss_ok=float(np.mean(loss[ok])) if ok.any() else None,
+                position_mpe_mean=float(pm.mean()) if ok.any() else None,
+                stiffness_mpe_mean=float(sm.mean()) if ok.any() else None)
     ctx.summary["robust"]["evaluation"] = table
     ctx.summary["robust"]["n_train"], ctx.summary["robust"]["n_heldout"] = int(rc["n_train"]), int(rc["n_heldout"])
     ctx.save()
@@ -296,6 +314,14 @@ def job_landscape(ctx: Ctx):
 def job_pareto(ctx: Ctx):
     lz = np.load(ctx.out / "landscape.npz")
     xs, ys, labels = [], [], []
+    kd0 = float(ctx.base.controller.desired_stiffness[0])
+    fin_x, fin_y = [], []  # final position error (%), final |K_d - K^| / K_d (%), per ring
+    for pre in ["tied"] + [f"pairs|{p}" for p in ("k1-k2", "k1-k3", "k2-k3")]:
+        if f"{pre}|stiffness_final" in lz:
+            st = lz[f"{pre}|status"].ravel()
+            ok = st != jb.STATUS_DIVERGED
+            fin_x += list(lz[f"{pre}|position_final_error_pct"].reshape(-1, 3)[ok].ravel())
+            fin_y += list((np.abs(kd0 - lz[f"{pre}|stiffness_final"]) / kd0 * 100).reshape(-1, 3)[ok].ravel())
     ok_t = lz["tied|status"] != jb.STATUS_DIVERGED
     xs += list(lz["tied|position_mpe"].mean(-1)[ok_t])
     ys += list(lz["tied|impedance_mpe"].mean(-1)[ok_t])
@@ -314,9 +340,14 @@ def job_pareto(ctx: Ctx):
         loss, terms, m = ev(O.broadcast(ctx.base._replace(controller=ctrl), 1))
         imp = float(np.mean((m.mass_mpe + m.damping_mpe + m.stiffness_mpe) / 3))
         points[name] = dict(position_mpe=float(np.mean(m.position_mpe)), impedance_mpe=imp,
+                            final_error_pct=float(np.mean(m.position_final_error_pct)),
+                            final_stiffness_error_pct=float(np.mean(np.abs(kd0 - m.stiffness_final) / kd0 * 100)),
                             status=jb.STATUS_NAMES[int(m.status[0])])
         if int(m.status[0]) != jb.STATUS_DIVERGED:
             xs.append(points[name]["position_mpe"]), ys.append(imp), labels.append(name)
+    traced = _pareto_traced(ctx) if ctx.cfg.get("pareto", {}).get("weights") else []
+    for t in traced:
+        xs.append(t["position_mpe"]), ys.append(t["impedance_mpe"]), labels.append(f"tuned w={t['w_position']}")
     xs, ys = np.asarray(xs), np.asarray(ys)
     front = pareto.nondominated(xs, ys)
     w = np.linspace(0, 1, 11)
@@ -328,10 +359,91 @@ def job_pareto(ctx: Ctx):
                                            impedance_mpe=float(ys[i])) for i in front],
         weight_sweep=[dict(w_position=float(a), label=labels[i], position_mpe=float(xs[i]),
                            impedance_mpe=float(ys[i])) for a, i in zip(w, picks)],
-        paper_points=points, steady_state_final_error_pct=100 * kt / (kt + kd),
+        paper_points=points, traced=traced, steady_state_final_error_pct=100 * kt / (kt + kd),
         meets_design_criteria=meets)
     ctx.save()
-    report.plot_pareto(ctx.out, xs, ys, front, picks, points, 100 * kt / (kt + kd))
+    eps = np.linspace(0.005, 0.95, 400)
+    bound = np.abs(kd - kt * (1 - eps) / eps) / kd * 100  # K^ = F/e = K_T (1 - eps) / eps
+    ctx.summary["pareto"]["steady_state_relation"] = (
+        "consistent RLS at steady state: K^ = F/e = K_T (1 - eps) / eps with eps the final position "
+        "error fraction, so final K^ error = |K_d - K_T (1 - eps)/eps| / K_d; zero only at "
+        f"eps = K_T/(K_T+K_d); at eps = 4 % it is {float(np.abs(kd - kt * 0.96 / 0.04) / kd * 100):.0f} %")
+    ctx.save()
+    report.plot_pareto(ctx.out, xs, ys, front, picks, points, 100 * kt / (kt + kd), traced,
+                       final=(np.asarray(fin_x), np.asarray(fin_y), 100 * eps, bound))
+
+
+def _pareto_traced(ctx: Ctx) -> list:
+    """Gradient tuning of K1-K3 for each weight w of position against impedance error.
+
+    The weight is a traced argument, so one compiled gradient serves every w."""
+    import jax
+    import jax.numpy as jnp
+    from . import losses as L
+    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
+    sc = ctx.scenario("npic")
+    pen = {k: cfg["loss"][k] for k in ("pressure", "actuator_force", "stroke", "divergence")}
+
+    def f(u, w):
+        ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
+        p = base._replace(controller=ctrl)
+        from .rollout import rollout
+        terms = L.loss_terms(rollout(p, sc), p, sc, cfg["limits"]["pressure_kpa"])
+        imp = (terms["mass_mpe"] + terms["damping_mpe"] + terms["stiffness_mpe"]) / 3
+        loss = w * terms["position_mpe"] + (1 - w) * imp + L.total(terms, pen)
+        return loss, dict(terms, impedance_mpe=imp, n_diverged=terms["diverged"],
+                          loss_per_patient=loss[None])
+
+    vg = jax.jit(jax.value_and_grad(f, has_aux=True))
+    u0 = np.asarray(P.to_unit(spec, P.get(spec, P.with_gain_set(base.controller, ctx.gain_sets["set1"]))))
+    tc = dict(cfg["tuner"], max_iters=int(cfg["pareto"].get("max_iters", 12)))
+    out = []
+    for w in cfg["pareto"]["weights"]:
+        res = tune(lambda u: vg(u, jnp.asarray(float(w))), spec, u0, tc,
+                   log_path=ctx.out / f"pareto_w{w}.csv")
+        (_, aux), _ = vg(jnp.asarray(res.best_u), jnp.asarray(float(w)))
+        out.append(dict(w_position=float(w), gains=_gains(spec, res.best_x), loss=res.best_loss,
+                        position_mpe=float(aux["position_mpe"]), impedance_mpe=float(aux["impedance_mpe"]),
+                        stiffness_mpe=float(aux["stiffness_mpe"]), mass_mpe=float(aux["mass_mpe"]),
+                        damping_mpe=float(aux["damping_mpe"])))
+        _log(f"pareto w={w}: position {out[-1]['position_mpe']:.3f} %, impedance {out[-1]['impedance_mpe']:.3f} %")
+    return out
+
+
+def job_criteria(ctx: Ctx):
+    """Can any setting meet the paper's criteria (position MPE < 4 %, every impedance MPE
+    < 1 %) at once? Gains (set 1, tuned) x desired stiffness (3500, 70000 N/m: the
+    K_d with K_T / (K_T + K_d) < 4 %) x RLS start (theta0 = 0 as configured, or theta0 =
+    [M_d, C_d, K_d] with P(0) = 1e-6 P(0): an estimator that starts at the answer)."""
+    import itertools
+    base = ctx.base
+    c0 = base.controller
+    gains = {"set 1": P.with_gain_set(c0, ctx.gain_sets["set1"]), "tuned": ctx.tuned_ctrl()}
+    rows, ctrls = [], []
+    for (gname, c), kd, start in itertools.product(gains.items(), (3500.0, 70000.0), ("zero", "desired")):
+        c = c._replace(desired_stiffness=np.full(3, kd))
+        if start == "desired":
+            th = np.stack([c.desired_mass, c.desired_damping, c.desired_stiffness], -1)
+            c = c._replace(rls=c.rls._replace(theta0=th, covariance0=c.rls.covariance0 * 1e-6,
+                                              covariance_max_trace=c.rls.covariance_max_trace * 1e-6))
+        ctrls.append(c)
+        rows.append(dict(gains=gname, kd=kd, rls_start=start))
+    import jax
+    batch = O.broadcast(base, len(ctrls))._replace(controller=jax.tree.map(lambda *a: np.stack(a), *ctrls))
+    loss, terms, m = ctx.evaluator("npic")(batch)
+    for i, r in enumerate(rows):
+        r.update(status=jb.STATUS_NAMES[int(m.status[i])],
+                 position_mpe=float(np.mean(m.position_mpe[i])),
+                 final_error_pct=float(np.mean(m.position_final_error_pct[i])),
+                 mass_mpe=float(np.mean(m.mass_mpe[i])), damping_mpe=float(np.mean(m.damping_mpe[i])),
+                 stiffness_mpe=float(np.mean(m.stiffness_mpe[i])),
+                 peak_pressure_kpa=float(np.max(m.peak_pressure_kpa[i])))
+        r["meets_criteria"] = bool(r["status"] != "diverged" and r["position_mpe"] < 4 and
+                                   max(r["mass_mpe"], r["damping_mpe"], r["stiffness_mpe"]) < 1)
+        _log(f"criteria {r}")
+    _write_csv(ctx.out / "criteria.csv", rows)
+    ctx.summary["criteria"] = rows
+    ctx.save()
 
 
 def main(argv=None):

@@ -28,6 +28,7 @@ def _summary(loss, terms, m):
     return dict(loss=np.asarray(loss), position_mpe=np.asarray(m.position_mpe),
                 position_final_error_pct=np.asarray(m.position_final_error_pct),
                 stiffness_mpe=np.asarray(m.stiffness_mpe), impedance_mpe=imp,
+                stiffness_final=np.asarray(m.stiffness_final),
                 mass_mpe=np.asarray(m.mass_mpe), damping_mpe=np.asarray(m.damping_mpe),
                 peak_force=np.asarray(m.peak_force), peak_pressure_kpa=np.asarray(m.peak_pressure_kpa),
                 status=np.asarray(m.status))

@@ -126,22 +126,45 @@ def plot_landscape(out, tied, pr, kd):
     _save(fig, out, "landscape_pairs.png")
 
 
-def plot_pareto(out, xs, ys, front, picks, points, steady):
-    fig, a = plt.subplots(figsize=(6, 4))
+def plot_pareto(out, xs, ys, front, picks, points, steady, traced=(), final=None):
+    fig, axs = plt.subplots(1, 2, figsize=(11, 4.2))
+    a = axs[0]
     a.scatter(xs, ys, s=6, c="lightgray", label="evaluated gains (stable)")
     a.plot(xs[front], ys[front], "b.-", label="non-dominated front")
     a.plot(xs[picks], ys[picks], "go", mfc="none", label="weighted-sum minimisers (11 weights)")
+    if traced:
+        a.plot([t["position_mpe"] for t in traced], [t["impedance_mpe"] for t in traced], "m^",
+               label="gradient-tuned, weight sweep")
     for name, p in points.items():
         if p["status"] != "diverged":
             a.plot(p["position_mpe"], p["impedance_mpe"], "*", ms=12, label=name)
     a.axvline(4.0, color="k", lw=0.8, ls=":", label="design criteria (4 %, 1 %)")
     a.axhline(1.0, color="k", lw=0.8, ls=":")
-    a.axvline(steady, color="r", lw=0.8, ls="--", label=f"steady-state K_T/(K_T+K_d) = {steady:.1f} %")
     a.set_xlabel("position MPE (%), mean over rings")
     a.set_ylabel("impedance MPE (%), mean of M^, C^, K^")
     a.set_yscale("log")
+    a.set_xscale("log")
     a.legend(fontsize=6)
     a.grid(alpha=0.3)
+    a.set_title("time-mean errors (paper's Table 5 sense)", fontsize=9)
+    a = axs[1]
+    if final is not None:
+        fx, fy, eps, bound = final
+        a.scatter(fx, fy, s=6, c="lightgray", label="evaluated gains, per ring (stable)")
+        a.plot(eps, bound, "r-", label="steady state, consistent RLS: K^ = K_T (1-e)/e")
+        for name, p in points.items():
+            if p["status"] != "diverged":
+                a.plot(p["final_error_pct"], p["final_stiffness_error_pct"], "*", ms=12, label=name)
+        a.axvline(4.0, color="k", lw=0.8, ls=":", label="design criteria (4 %, 1 %)")
+        a.axhline(1.0, color="k", lw=0.8, ls=":")
+        a.axvline(steady, color="r", lw=0.8, ls="--", label=f"K_T/(K_T+K_d) = {steady:.1f} %")
+        a.set_xscale("log")
+        a.set_yscale("log")
+        a.set_xlabel("final position error (%)")
+        a.set_ylabel("final stiffness error |K_d - K^|/K_d (%)")
+        a.legend(fontsize=6)
+        a.grid(alpha=0.3)
+        a.set_title("end of the run, against the steady-state relation", fontsize=9)
     _save(fig, out, "pareto.png")
 
 
