@@ -80,6 +80,7 @@ class Scenario(NamedTuple):
     seed: int = 0
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
     initial_offset: tuple = (0.0,) * 18  # (18,) start at q = offset (at rest) instead of home
+    remat: bool = False  # jax.checkpoint each period: reverse-mode memory of one carry per step
 
 
 class ControllerState(NamedTuple):
@@ -282,9 +283,13 @@ def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
 def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
     _check_scenario(scenario)
-    _, traj = jax.lax.scan(
-        lambda c, k: _period(params, scenario, c, k), initial_state(params, scenario), jnp.arange(scenario.n_steps)
-    )
+
+    def body(carry, k):
+        return _period(params, scenario, carry, k)
+
+    if scenario.remat:
+        body = jax.checkpoint(body)
+    _, traj = jax.lax.scan(body, initial_state(params, scenario), jnp.arange(scenario.n_steps))
     return traj
 
 
