@@ -454,6 +454,10 @@ def main(argv=None):
     ap.add_argument("--resume", action="store_true", help="tune: resume from the checkpoint")
     ap.add_argument("--patients", type=int, default=None, help="mc: number of patients")
     args = ap.parse_args(argv)
+    import faulthandler
+    import signal
+    if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>` prints every thread's stack (hangs)
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
     ctx = Ctx(C.load(args.config), args.out)
     jobs = JOBS if args.job == "all" else (args.job,)
     t_all = time.perf_counter()
