@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 import jaxbrace as jb
 from tuning import config as C

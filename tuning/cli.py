@@ -9,7 +9,6 @@ pareto, report. Later jobs read the tuned gains from summary.json.
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path

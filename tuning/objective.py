@@ -6,7 +6,6 @@ nominal patient or a batch of patients (risk "mean" = expected loss, "cvar" = CV
 together) in vmapped chunks of fixed size, so one compile serves every batch.
 """
 
-from functools import partial
 
 import jax
 import jax.numpy as jnp
