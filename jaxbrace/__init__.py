@@ -62,6 +62,7 @@ from ._control import ControllerParams as ControllerParams
 from ._control import admittance_step as admittance_step
 from ._control import idc_generalized_force as idc_generalized_force
 from ._control import npic_desired_force as npic_desired_force
+from ._control import with_npic_gains as with_npic_gains
 from ._eom import DynamicsTerms as DynamicsTerms
 from ._eom import dynamics_terms as dynamics_terms
 from ._eom import forward_dynamics_from_terms as forward_dynamics_from_terms

@@ -41,6 +41,12 @@ class ControllerParams(NamedTuple):
     force_filter_alpha: jnp.ndarray  # () first-order low-pass coefficient in (0, 1]; 1 = off
 
 
+def with_npic_gains(params: ControllerParams, k) -> ControllerParams:
+    """params with K1 = K2 = K3 = k, a scalar or (3,) per ring (the paper's gain sets)."""
+    k = jnp.broadcast_to(jnp.asarray(k, dtype=jnp.float64), (3,))
+    return params._replace(k1=k, k2=k, k3=k)
+
+
 class AdmittanceState(NamedTuple):
     error: jnp.ndarray  # (3,) e_v = x_d - x_v (m)
     error_rate: jnp.ndarray  # (3,) de_v/dt (m/s)

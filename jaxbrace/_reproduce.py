@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import X_INDICES
+from ._control import X_INDICES, with_npic_gains
 from ._eom import dynamics_terms
 from ._loading import load_controller, load_params, load_scenario
 from ._simulate import STATUS_NAMES, simulate
@@ -41,8 +41,7 @@ IN_VIVO = (2758.34, 361.22)
 
 
 def _with_gains(params, k):
-    k = jnp.broadcast_to(jnp.asarray(k, dtype=jnp.float64), (3,))
-    return params._replace(controller=params.controller._replace(k1=k, k2=k, k3=k))
+    return params._replace(controller=with_npic_gains(params.controller, k))
 
 
 def _np(tree):

@@ -17,8 +17,7 @@ def params():
 
 
 def _with_gains(params, k):
-    k = jnp.broadcast_to(jnp.asarray(k, dtype=jnp.float64), (3,))
-    return params._replace(controller=params.controller._replace(k1=k, k2=k, k3=k))
+    return params._replace(controller=jb.with_npic_gains(params.controller, k))
 
 
 def test_pic_steady_state_matches_closed_form_under_vmap_over_stiffness(params):

@@ -94,5 +94,4 @@ def labels(spec: Spec) -> list:
 
 def with_gain_set(ctrl: jb.ControllerParams, k) -> jb.ControllerParams:
     """ctrl with K1 = K2 = K3 = k per ring (the paper's gain sets)."""
-    k = jnp.asarray(k, dtype=jnp.float64)
-    return ctrl._replace(k1=k, k2=k, k3=k)
+    return jb.with_npic_gains(ctrl, k)
