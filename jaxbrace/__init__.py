@@ -95,3 +95,10 @@ from ._integrate import INTEGRATORS as INTEGRATORS
 from ._integrate import rollout as rollout
 from ._integrate import step as step
 from ._trajectory import cubic_trajectory as cubic_trajectory
+
+# Linear algebra and devices
+from ._linalg import solve as solve
+from ._linalg import solve_spd as solve_spd
+from ._devices import batch_sharding as batch_sharding
+from ._devices import shard_batch as shard_batch
+from ._devices import use_cpu_devices as use_cpu_devices

@@ -12,6 +12,7 @@ import jax.numpy as jnp
 
 from ._dynamics import coriolis_forces, gravity_forces, kinetic_energy, mass_matrix, potential_energy
 from ._kinematics import jacobian
+from ._linalg import solve, solve_spd
 from ._torso import torso_energy, torso_wrench
 from ._types import Brace, State, Torso
 
@@ -42,7 +43,7 @@ def forward_dynamics_from_terms(terms: DynamicsTerms, torso: Torso, q, qd, tau, 
     rhs = terms.jacobian.T @ tau - terms.bias - _torso_free_wrench(torso, q, qd)
     if disturbance is not None:
         rhs = rhs - disturbance
-    return jnp.linalg.solve(mass, rhs)
+    return solve_spd(mass, rhs)
 
 
 def forward_dynamics(brace: Brace, torso: Torso, q, qd, tau, disturbance=None):
@@ -67,7 +68,7 @@ def generalized_inverse_dynamics(brace: Brace, torso: Torso, q, qd, qdd, disturb
 def inverse_dynamics(brace: Brace, torso: Torso, q, qd, qdd, disturbance=None):
     """(18,) actuator forces tau (N) that produce the motion (q, qd, qdd) against the torso."""
     wrench = generalized_inverse_dynamics(brace, torso, q, qd, qdd, disturbance)
-    return jnp.linalg.solve(jacobian(brace, q).T, wrench)
+    return solve(jacobian(brace, q).T, wrench)
 
 
 def total_energy(brace: Brace, torso: Torso, state: State):

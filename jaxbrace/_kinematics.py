@@ -5,6 +5,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._linalg import solve
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -174,7 +175,7 @@ def forward_kinematics(brace: Brace, lengths, q0=None, tol=1e-12, max_iter=50, m
         q, r, it, status = carry
         jac = jacobian(brace, q)
         singular = ~(jnp.linalg.cond(jac) < max_condition)
-        q_new = q - jnp.linalg.solve(jac, r)
+        q_new = q - solve(jac, r)
         q_new = jnp.where(singular, q, q_new)
         status = jnp.where(singular, FK_SINGULAR, status)
         return q_new, residual_of(q_new), it + 1, status

@@ -44,6 +44,7 @@ from ._control import (
 from ._eom import DynamicsTerms, dynamics_terms, forward_dynamics_from_terms
 from ._integrate import step as plant_step
 from ._kinematics import leg_lengths
+from ._linalg import solve
 from ._rls import RLSState, rls_init, rls_update
 from ._torso import torso_wrench
 from ._trajectory import cubic_trajectory
@@ -205,7 +206,7 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
     # 5. inner loop
     terms = dynamics_terms(brace, q, qd)
     f_tau = idc_generalized_force(ctrl, terms.mass, terms.bias, q, qd, q_ref, qd_ref, qdd_ref, filtered)
-    tau = jnp.linalg.solve(terms.jacobian.T, f_tau)
+    tau = solve(terms.jacobian.T, f_tau)
     info = ControlInfo(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
                        force=force, theta_hat=rls.theta)
     return info, ControllerState(qd, e_dot, filtered, admittance, rls)

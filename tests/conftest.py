@@ -6,6 +6,10 @@ jax.config.update("jax_enable_x64", True)
 
 import jaxbrace as jb  # noqa: E402
 
+# Two XLA CPU devices, as the command-line jobs use (one per core on CI), so that the
+# tests run the sharded batch path; unsharded computations stay on device 0.
+jb.use_cpu_devices(2)
+
 
 @pytest.fixture(scope="session")
 def brace():

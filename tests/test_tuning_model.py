@@ -62,3 +62,11 @@ def test_batch_with_a_diverging_patient_keeps_statistics_finite(setup):
     assert np.all(np.isfinite(loss))  # the frozen state keeps even the diverged one finite
     # robust objective on the same batch: the divergence shows in the value, gradient finite
     assert terms["diverged"].tolist() == [0.0, 0.0, 1.0, 0.0]
+
+    # the chunk ran split over the session's two CPU devices (conftest.py) and gives the
+    # numbers of one unsharded rollout
+    assert len(jax.devices()) == 2 and jb.batch_sharding(ev.chunk) is not None
+    one = jb.SimParams(base.brace, jax.tree.map(lambda a: a[0], torsos), base.controller)
+    traj = jb.simulate_trajectory(one, sc)
+    ref = losses.total(losses.loss_terms(traj, one, sc, cfg["limits"]["pressure_kpa"]), cfg["loss"])
+    np.testing.assert_allclose(loss[0], float(ref), rtol=1e-10)

@@ -452,13 +452,17 @@ def main(argv=None):
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--resume", action="store_true", help="tune: resume from the checkpoint")
     ap.add_argument("--patients", type=int, default=None, help="mc: number of patients")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="XLA CPU devices to split patient batches over (default: one per core)")
     args = ap.parse_args(argv)
+    n_devices = jb.use_cpu_devices(args.devices)  # before any JAX computation
     import faulthandler
     import signal
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>` prints every thread's stack (hangs)
         faulthandler.register(signal.SIGUSR1, all_threads=True)
     ctx = Ctx(C.load(args.config), args.out)
     jobs = JOBS if args.job == "all" else (args.job,)
+    _log(f"{n_devices} XLA CPU device(s)")
     t_all = time.perf_counter()
     for job in jobs:
         t = time.perf_counter()

@@ -7,6 +7,9 @@ together) in vmapped chunks of fixed size, so one compile serves every batch.
 """
 
 
+import sys
+import time
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -35,6 +38,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
     """
     weights = cfg["loss"]
     p_max = cfg["limits"]["pressure_kpa"]
+    if torsos is not None:  # patients split over the XLA devices (one per core), u replicated
+        torsos = jb.shard_batch(torsos)
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
@@ -100,13 +105,17 @@ class BatchEvaluator:
     """Loss terms, total loss and Metrics of a batch of SimParams, in fixed-size chunks.
 
     One instance per (scenario, cfg); the vmapped rollout is compiled once, on the first
-    call, and reused for every later batch of any size.
+    call, and reused for every later batch of any size. Each chunk is split across the
+    XLA devices (`jb.use_cpu_devices`: one per core), so the chunk is rounded up to a
+    multiple of the device count.
     """
 
     def __init__(self, scenario: jb.Scenario, cfg: dict, chunk: int | None = None):
         self.scenario = scenario
         self.cfg = cfg
-        self.chunk = int(chunk or cfg.get("monte_carlo", {}).get("chunk", 50))
+        chunk = int(chunk or cfg.get("monte_carlo", {}).get("chunk", 50))
+        n_dev = len(jax.devices())
+        self.chunk = -(-chunk // n_dev) * n_dev
         p_max = cfg["limits"]["pressure_kpa"]
         weights = cfg["loss"]
 
@@ -117,14 +126,19 @@ class BatchEvaluator:
         self._fn = jax.jit(jax.vmap(one))
         self.rollouts = 0
 
-    def __call__(self, batch) -> tuple:
+    def __call__(self, batch, progress: bool = False) -> tuple:
         """batch: SimParams with a leading axis of any size n -> (loss (n,), terms, metrics)
-        as numpy arrays."""
+        as numpy arrays. progress: print one line per chunk to stderr."""
         n = jax.tree.leaves(batch)[0].shape[0]
         outs = []
+        start = time.perf_counter()
         for s in range(0, n, self.chunk):
+            if progress and s:
+                rate = s / (time.perf_counter() - start)
+                print(f"  {s}/{n} rollouts, {rate:.1f}/s, ~{(n - s) / rate:.0f} s left",
+                      file=sys.stderr, flush=True)
             idx = np.minimum(np.arange(s, s + self.chunk), n - 1)  # pad with the last one
-            part = jax.tree.map(lambda a: a[idx], batch)
+            part = jb.shard_batch(jax.tree.map(lambda a: a[idx], batch))
             outs.append(jax.device_get(self._fn(part)))
         self.rollouts += n
         out = jax.tree.map(lambda *a: np.concatenate(a)[:n], *outs)

@@ -13,8 +13,13 @@ w = J_l(theta) dtheta/dt, body angular velocity w_b = R^T w.
 import jax
 import jax.numpy as jnp
 
+from .._linalg import solve
 from .._rotation import left_jacobian, rotation_matrix
 from .._types import Brace, Torso
+
+# (3, 3, 3) matrices, (3, 3) right-hand sides -> (3, 3): one 3 x 3 solve per ring, in plain
+# XLA operations (a batched LAPACK call can deadlock on CPU; see jaxbrace/_linalg.py)
+_solve3 = jax.vmap(solve)
 
 
 def quat_from_rotvec(theta):
@@ -70,7 +75,7 @@ def qvel_to_qd(q, qvel):
     q, qvel = jnp.asarray(q).reshape(3, 6), jnp.asarray(qvel).reshape(3, 6)
     theta = q[:, 3:]
     w = jnp.einsum("kij,kj->ki", rotation_matrix(theta), qvel[:, 3:])
-    theta_dot = jnp.linalg.solve(left_jacobian(theta), w[..., None])[..., 0]
+    theta_dot = _solve3(left_jacobian(theta), w)
     return jnp.concatenate([qvel[:, :3], theta_dot], axis=-1).reshape(18)
 
 
@@ -85,7 +90,7 @@ def qacc_to_qdd(q, qd, qacc):
     jl, jl_dot = jax.jvp(left_jacobian, (theta,), (theta_dot,))
     alpha = jnp.einsum("kij,kj->ki", rotation_matrix(theta), qacc[:, 3:])
     rhs = alpha - jnp.einsum("kij,kj->ki", jl_dot, theta_dot)
-    theta_ddot = jnp.linalg.solve(jl, rhs[..., None])[..., 0]
+    theta_ddot = _solve3(jl, rhs)
     return jnp.concatenate([qacc[:, :3], theta_ddot], axis=-1).reshape(18)
 
 
@@ -101,7 +106,7 @@ def torso_world_wrench(torso: Torso, q, qd):
     q = jnp.asarray(q)
     gen = (torso.damping.reshape(-1) * qd + torso.stiffness.reshape(-1) * (q - torso.rest_pose)).reshape(3, 6)
     theta = q.reshape(3, 6)[:, 3:]
-    torque = -jnp.linalg.solve(jnp.swapaxes(left_jacobian(theta), -1, -2), gen[:, 3:, None])[..., 0]
+    torque = -_solve3(jnp.swapaxes(left_jacobian(theta), -1, -2), gen[:, 3:])
     return jnp.concatenate([-gen[:, :3], torque], axis=-1)
 
 

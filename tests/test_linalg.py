@@ -1,0 +1,60 @@
+"""The plain-XLA solves of jaxbrace/_linalg.py against LAPACK (numpy), with pivoting,
+vmap, gradients and bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from conftest import random_pose
+
+
+@pytest.mark.parametrize("n", [1, 3, 6, 18])
+def test_solve_matches_numpy(rng, n):
+    for _ in range(5):
+        a = rng.normal(size=(n, n))
+        b = rng.normal(size=n)
+        b2 = rng.normal(size=(n, 4))
+        np.testing.assert_allclose(jb.solve(a, b), np.linalg.solve(a, b), rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(jb.solve(a, b2), np.linalg.solve(a, b2), rtol=1e-10, atol=1e-12)
+
+
+def test_solve_needs_and_uses_pivoting():
+    # a zero leading pivot: elimination without row swaps would divide by zero
+    a = np.array([[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]])
+    b = np.array([1.0, 2.0, 3.0])
+    np.testing.assert_allclose(jb.solve(a, b), np.linalg.solve(a, b), rtol=1e-12)
+    # tiny pivot: without pivoting the error is ~1e-4, with it machine precision
+    a = np.array([[1e-12, 1.0], [1.0, 1.0]])
+    np.testing.assert_allclose(jb.solve(a, np.array([1.0, 2.0])), np.linalg.solve(a, [1.0, 2.0]),
+                               rtol=1e-14)
+
+
+def test_solve_spd_matches_numpy_on_mass_matrix(brace, rng):
+    for _ in range(3):
+        m = np.asarray(jb.mass_matrix(brace, jnp.asarray(random_pose(rng))))
+        b = rng.normal(size=18)
+        np.testing.assert_allclose(jb.solve_spd(m, b), np.linalg.solve(m, b), rtol=1e-10)
+
+
+def test_solve_vmaps_and_differentiates_like_lapack(rng):
+    a = jnp.asarray(rng.normal(size=(8, 18, 18)))
+    b = jnp.asarray(rng.normal(size=(8, 18)))
+    lapack = jax.vmap(jnp.linalg.solve)
+    np.testing.assert_allclose(jax.vmap(jb.solve)(a, b), lapack(a, b), rtol=1e-9, atol=1e-11)
+
+    def loss(solver, a, b):
+        return jnp.sum(jnp.sin(solver(a, b)))
+
+    ga, gb = jax.grad(loss, argnums=(1, 2))(jb.solve, a[0], b[0])
+    ra, rb = jax.grad(loss, argnums=(1, 2))(jnp.linalg.solve, a[0], b[0])
+    np.testing.assert_allclose(ga, ra, rtol=1e-8, atol=1e-10)
+    np.testing.assert_allclose(gb, rb, rtol=1e-8, atol=1e-10)
+
+
+def test_solve_rejects_bad_shapes():
+    with pytest.raises(ValueError, match="expected a"):
+        jb.solve(np.ones((3, 2)), np.ones(3))
+    with pytest.raises(ValueError, match="expected a"):
+        jb.solve(np.eye(3), np.ones(4))
