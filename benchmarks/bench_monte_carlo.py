@@ -1,6 +1,6 @@
 """Benchmark: N-patient Monte Carlo of the paper's scenario (NPIC, gain set 1).
 
-    python benchmarks/bench_monte_carlo.py [--patients 1000] [--chunk 250] [--devices N]
+    python benchmarks/bench_monte_carlo.py [--patients 1000] [--chunk 50] [--devices N]
         [--steps 4000] [--integrator semi_implicit_euler] [--one-device-reference 0]
 
 Splits the host into N XLA CPU devices (default: one per core; jb.use_cpu_devices) and
@@ -31,7 +31,7 @@ from tuning import params as P
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--patients", type=int, default=1000)
-    ap.add_argument("--chunk", type=int, default=250)
+    ap.add_argument("--chunk", type=int, default=None, help="default: tuning/config.toml (50)")
     ap.add_argument("--devices", type=int, default=None, help="XLA CPU devices (default: cores)")
     ap.add_argument("--one-device-reference", type=int, default=0, metavar="P",
                     help="also time P patients on one device, in a child process")
@@ -71,7 +71,7 @@ def main():
     if args.one_device_reference:
         ref = Path(args.out).with_name("benchmark_one_device.json")
         cmd = [sys.executable, __file__, "--devices", "1", "--patients", str(args.one_device_reference),
-               "--chunk", str(args.one_device_reference), "--steps", str(sc.n_steps),
+               "--chunk", str(ev.chunk), "--steps", str(sc.n_steps),
                "--integrator", sc.integrator, "--out", str(ref)]
         subprocess.run(cmd, check=True)
         one = json.loads(ref.read_text())

@@ -55,7 +55,8 @@ def plot_mc(out, per):
     for a, (k, lab) in zip(ax, keys):
         for name, d in per.items():
             ok = d["status"] != jb.STATUS_DIVERGED
-            if ok.sum() == 0:
+            if ok.sum() == 0:  # say so in the legend instead of drawing nothing silently
+                a.plot([], [], ls="none", label=f"{name} (all {ok.size} diverged, not drawn)")
                 continue
             a.hist(d[k][ok], bins=30, histtype="step", label=f"{name} ({int((~ok).sum())} diverged)")
         a.set_xlabel(lab + ", mean over rings" if "pressure" not in k else lab + ", max over rings")
