@@ -168,7 +168,7 @@ def job_mc(ctx: Ctx, n=None):
     out, per = {}, {}
     for name, (kind, ctrl) in ctx.controllers().items():
         t = time.perf_counter()
-        (loss, terms, m), s = monte_carlo.run(ctx.evaluator(kind), ctx.base, torsos, ctrl)
+        (loss, terms, m), s = monte_carlo.run(ctx.evaluator(kind), ctx.base, torsos, ctrl, progress=True)
         s["seconds_incl_compile"] = time.perf_counter() - t
         out[name], per[name] = s, dict(loss=loss, position_mpe=np.mean(m.position_mpe, -1),
                                        stiffness_mpe=np.mean(m.stiffness_mpe, -1),

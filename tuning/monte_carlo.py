@@ -78,7 +78,7 @@ def summarise(loss, terms, metrics) -> dict:
     return out
 
 
-def run(evaluator, base: jb.SimParams, torsos: jb.Torso, ctrl=None):
-    """(loss, terms, metrics) per patient as numpy, and their summary."""
-    loss, terms, metrics = evaluator(patient_params(base, torsos, ctrl))
+def run(evaluator, base: jb.SimParams, torsos: jb.Torso, ctrl=None, progress: bool = False):
+    """(loss, terms, metrics) per patient as numpy, and their summary (progress: a line per chunk)."""
+    loss, terms, metrics = evaluator(patient_params(base, torsos, ctrl), progress=progress)
     return (loss, terms, metrics), summarise(loss, terms, metrics)
