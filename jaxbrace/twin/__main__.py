@@ -1,6 +1,6 @@
-"""`python -m jaxbrace.twin`: regenerate results/mujoco/."""
+"""`python -m jaxbrace.twin`: regenerate results/mujoco/ (same as `jaxbrace twin`)."""
 
-from .report import main
+from jaxbrace.experiments.twin_report import main
 
 if __name__ == "__main__":
     main()

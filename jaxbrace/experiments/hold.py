@@ -8,14 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._config import load_scenario_dict
-from ._eom import inverse_dynamics
-from ._integrate import rollout
-from ._kinematics import leg_lengths
-from ._loading import load_config, load_torso
-from ._stability import open_loop_growth_rate
-from ._trajectory import cubic_trajectory
-from ._types import State
+from jaxbrace import (
+    State, cubic_trajectory, inverse_dynamics, leg_lengths, load_config, load_scenario_dict,
+    load_torso, open_loop_growth_rate, rollout,
+)
 
 
 def run_hold(out_dir="results/hold", brace_path=None, torso_path=None, scenario_path=None):

@@ -12,21 +12,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import _eom, _integrate, _dynamics
-from .._loading import load_config, load_torso
-from .._types import State
-from . import fe_torso as fe
-from .mjcf import build_model, massless_limbs
-from .simulate import (
-    jax_closed_loop, leg_pd_policy, mjx_batched_rollout, mjx_model, mjx_rollout,
-    mujoco_closed_loop, mujoco_forward_dynamics, mujoco_rollout,
+import jaxbrace as jb
+from jaxbrace import State, load_config, load_torso
+from jaxbrace.twin import fe_torso as fe
+from jaxbrace.twin import (
+    build_model, jax_closed_loop, leg_pd_policy, massless_limbs, mjx_batched_rollout, mjx_model,
+    mjx_rollout, mujoco_closed_loop, mujoco_forward_dynamics, mujoco_rollout,
 )
 
-LEVELS = ("T11 (ring B)", "T7 (ring C)", "T4 (ring D)")
-PAPER_T3 = ((2933, 49), (2714, 85), (2730, 117))
-PAPER_T4 = ((2829, 42), (2860, 68), (2645, 68))
-PAPER_P = (31.6, 91.6, 62.5)
-INVIVO = (2758.34, 361.22)
+from .paper import FE_MEAN_PRESSURE_KPA as PAPER_P
+from .paper import IN_VIVO_STIFFNESS as INVIVO
+from .paper import LEVELS
+from .paper import TABLE3_FE_STIFFNESS as PAPER_T3
+from .paper import TABLE4_EQ40_STIFFNESS as PAPER_T4
+
 DT, N = 1e-3, 1000
 
 
@@ -57,7 +56,7 @@ def cross_check(out_dir):
     rows = []
     rng = np.random.default_rng(0)
     m0, mt = build_model(brace), build_model(brace, torso)
-    fd = jax.jit(_eom.forward_dynamics)
+    fd = jax.jit(jb.forward_dynamics)
 
     def add(check, value, unit, note):
         rows.append(dict(check=check, value=float(value), unit=unit, note=note))
@@ -83,8 +82,8 @@ def cross_check(out_dir):
     limb = np.max(np.stack(limb), axis=0)
     add("limb masses: qdd change at random states (max over DOFs)", limb.max(), "relative",
         f"largest at q index {int(limb.argmax())} (ring {'BCD'[limb.argmax() // 6]}, coordinate {limb.argmax() % 6})")
-    m_full = np.asarray(_dynamics.mass_matrix(full, jnp.zeros(18)))
-    m_zero = np.asarray(_dynamics.mass_matrix(brace, jnp.zeros(18)))
+    m_full = np.asarray(jb.mass_matrix(full, jnp.zeros(18)))
+    m_zero = np.asarray(jb.mass_matrix(brace, jnp.zeros(18)))
     add("limb masses: max relative change of a diagonal entry of M(0)", float(np.max(np.diag(m_full) / np.diag(m_zero) - 1)), "relative", "")
     add("limb masses: ||M_full - M_massless|| / ||M_massless|| at q = 0",
         float(np.linalg.norm(m_full - m_zero) / np.linalg.norm(m_zero)), "relative", "Frobenius")
@@ -96,10 +95,10 @@ def cross_check(out_dir):
     forced = 8.0 + amp * np.sin(2 * np.pi * freq * t[:, None] * (1 + t[:, None]))
     series = {}
     for name, taus in (("free motion under gravity", np.zeros((N, 18))), ("recorded force history", forced)):
-        ref = _integrate.rollout(brace, torso0, s0, jnp.asarray(taus), DT)
+        ref = jb.rollout(brace, torso0, s0, jnp.asarray(taus), DT)
         stage = mujoco_rollout(brace, torso0, s0, taus, DT, torso_mode="stage")
         step = mujoco_rollout(brace, torso0, s0, taus, DT, torso_mode="step")
-        withl = _integrate.rollout(full, torso0, s0, jnp.asarray(taus), DT)
+        withl = jb.rollout(full, torso0, s0, jnp.asarray(taus), DT)
         add(f"{name}: MuJoCo C RK4, torso per stage, max |dq| over 1 s", _err(stage.q, ref.q), "m or rad", "dt = 1 ms")
         add(f"{name}: same, max |dqd|", _err(stage.qd, ref.qd), "m/s or rad/s", "")
         add(f"{name}: torso as xfrc_applied held over the step, max |dq|", _err(step.q, ref.q), "m or rad", "zero-order hold, first order in dt")
@@ -108,7 +107,7 @@ def cross_check(out_dir):
         series[name] = (np.abs(np.asarray(stage.q) - np.asarray(ref.q)).max(1),
                         np.abs(np.asarray(step.q) - np.asarray(ref.q)).max(1),
                         np.abs(np.asarray(stage.q) - np.asarray(withl.q)).max(1))
-    ref = _integrate.rollout(brace, torso, s0, jnp.asarray(forced), DT)
+    ref = jb.rollout(brace, torso, s0, jnp.asarray(forced), DT)
     got = mujoco_rollout(brace, torso, s0, forced, DT)
     add("recorded force history with torso mass M_T (armature): max |dq|", _err(got.q, ref.q), "m or rad",
         f"rotations up to {float(np.abs(np.asarray(ref.q)[:, 3::6]).max()):.2g} rad; translational M_T alone is exact")
@@ -116,7 +115,7 @@ def cross_check(out_dir):
     t0 = time.perf_counter()
     mj = jax.jit(lambda s, u: mjx_rollout(m, brace, torso0, s, u))(s0, jnp.asarray(forced))
     mj.q.block_until_ready()
-    ref = _integrate.rollout(brace, torso0, s0, jnp.asarray(forced), DT)
+    ref = jb.rollout(brace, torso0, s0, jnp.asarray(forced), DT)
     add("MJX under jit, recorded force history, max |dq|", _err(mj.q, ref.q), "m or rad", f"incl. compile {time.perf_counter() - t0:.0f} s")
     add("MJX under jit, recorded force history, max |dqd|", _err(mj.qd, ref.qd), "m/s or rad/s", "")
     policy = leg_pd_policy(brace, jnp.tile(jnp.asarray([-12e-3, 0, 0, 0, 0, 0]), 3), move_duration=0.8)
@@ -261,7 +260,7 @@ def throughput(out_dir, batch=16, n_steps=200):
     taus = jnp.zeros((n_steps, 18))
     k = jnp.stack([torso0.stiffness * f for f in np.linspace(0.5, 1.5, batch)])
     m = mjx_model(brace, None, DT)
-    jb_batched = jax.jit(jax.vmap(lambda kk: _integrate.rollout(brace, torso0._replace(stiffness=kk), s0, taus, DT)))
+    jb_batched = jax.jit(jax.vmap(lambda kk: jb.rollout(brace, torso0._replace(stiffness=kk), s0, taus, DT)))
     rows = []
     for name, fn in (("MJX twin (RK4; torso per stage; vmap)", lambda: mjx_batched_rollout(m, brace, torso0, k, s0, taus)),
                      ("jb.rollout (RK4; vmap)", lambda: jb_batched(k))):

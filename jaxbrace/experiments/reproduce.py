@@ -14,30 +14,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._control import X_INDICES, with_npic_gains
-from ._eom import dynamics_terms
-from ._loading import load_controller, load_params, load_scenario
-from ._simulate import STATUS_NAMES, simulate
+from jaxbrace import STATUS_NAMES, X_INDICES, dynamics_terms, load_controller, load_params, load_scenario
+from jaxbrace import simulate, with_npic_gains
 
-RINGS = ("B (T11)", "C (T7)", "D (T4)")
-SGP = ("SGP1", "SGP2", "SGP3")
-# Table 5 of the paper (mean % errors: position, mass, damping, stiffness), transcribed.
-PAPER_TABLE5 = {
-    ("SGP1", "NPIC", "set1"): (3.2797, 54.7941, 0.0022, 4.7527e-05),
-    ("SGP1", "NPIC", "set2"): (43.552, 0.6497, 0.0011, 2.8729e-04),
-    ("SGP1", "PIC", "set1"): (16.9347, 40.5035, 0.0028, 3.6093e-04),
-    ("SGP1", "PIC", "set2"): (18.9381, 46.4494, 0.0019, 4.2008e-04),
-    ("SGP2", "NPIC", "set1"): (1.295, 71.3858, 0.0016, 2.3732e-05),
-    ("SGP2", "NPIC", "set2"): (30.1641, 0.691, 0.0011, 2.9662e-04),
-    ("SGP2", "PIC", "set1"): (11.4851, 62.4788, 0.0027, 3.0816e-04),
-    ("SGP2", "PIC", "set2"): (12.9959, 70.5545, 0.0018, 3.5578e-04),
-    ("SGP3", "NPIC", "set1"): (0.8755, 76.5902, 0.0013, 1.5738e-05),
-    ("SGP3", "NPIC", "set2"): (27.7505, 0.9789, 0.0013, 3.2237e-04),
-    ("SGP3", "PIC", "set1"): (10.5578, 69.9322, 0.0026, 2.6828e-04),
-    ("SGP3", "PIC", "set2"): (11.9646, 78.3021, 0.0017, 3.0824e-04),
-}
-PAPER_TABLE4 = (2829.0, 2860.0, 2645.0)
-IN_VIVO = (2758.34, 361.22)
+from .paper import IN_VIVO_STIFFNESS as IN_VIVO
+from .paper import RINGS, SGP, TABLE4_EQ40_MEAN as PAPER_TABLE4
+from .paper import TABLE5 as PAPER_TABLE5
 
 
 def _with_gains(params, k):
@@ -292,7 +274,7 @@ def run_reproduce(out_root="results", log=print):
         seconds=time.time() - start,
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    from ._reproduction_report import write_report
+    from .reproduction_report import write_report
 
     write_report(out_root / "REPRODUCTION.md", summary, params, gain_sets, scenario)
     log(f"done in {summary['seconds']:.0f} s: {out}/ and {out_root / 'REPRODUCTION.md'}")

@@ -17,11 +17,11 @@ def main(argv=None):
     args = parser.parse_args(argv)
 
     if args.command == "hold":
-        from ._hold import run_hold
+        from .hold import run_hold
 
         run_hold(args.out, args.brace, args.torso, args.scenario)
     elif args.command == "reproduce":
-        from ._reproduce import run_reproduce
+        from .reproduce import run_reproduce
 
         run_reproduce(args.out, log=lambda m: print(m, flush=True))
 
