@@ -5,16 +5,50 @@ what was expected. Nothing is defaulted silently: a field is either present or h
 default written in this module's schema.
 """
 
+import difflib
+import importlib.resources
 import math
 import tomllib
 from pathlib import Path
 
 import numpy as np
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _packaged_config_dir() -> Path:
+    """The default TOML files: `jaxbrace/configs/` in an installed wheel (the top-level
+    `configs/` folder, shipped by hatchling's force-include), `configs/` in a checkout."""
+    packaged = Path(str(importlib.resources.files("jaxbrace"))) / "configs"
+    return packaged if packaged.is_dir() else Path(__file__).resolve().parent.parent / "configs"
+
+
+CONFIG_DIR = _packaged_config_dir()
 DEFAULT_BRACE = CONFIG_DIR / "brace.toml"
 DEFAULT_TORSO = CONFIG_DIR / "torso.toml"
 DEFAULT_SCENARIO = CONFIG_DIR / "scenario.toml"
+# The files a `--config DIR` folder may hold (tuning.toml is read by `tuning`).
+CONFIG_NAMES = ("brace", "torso", "controller", "scenario", "tuning")
+
+
+def config_paths(config_dir=None) -> dict:
+    """name -> TOML path for each of CONFIG_NAMES: `<config_dir>/<name>.toml` where that file
+    exists, else None (the packaged default). Unknown .toml files in the folder are an error
+    (a misspelt file name would otherwise be ignored silently)."""
+    out = dict.fromkeys(CONFIG_NAMES)
+    if config_dir is None:
+        return out
+    folder = Path(config_dir)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: --config: not a folder (expected a folder of TOML files "
+                          f"named {', '.join(n + '.toml' for n in CONFIG_NAMES)})")
+    for path in sorted(folder.glob("*.toml")):
+        if path.stem not in CONFIG_NAMES:
+            close = difflib.get_close_matches(path.stem, CONFIG_NAMES, n=1)
+            hint = f"; did you mean {close[0]}.toml?" if close else ""
+            raise ConfigError(f"{path}: unknown config file (known: "
+                              f"{', '.join(n + '.toml' for n in CONFIG_NAMES)}){hint}")
+        out[path.stem] = path
+    return out
 
 # Platform Jacobians (dimensionless, see platform_condition_numbers) worse than this
 # are rejected as (near-)singular geometry. The paper's repaired geometry gives ~20-60.

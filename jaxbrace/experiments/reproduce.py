@@ -14,7 +14,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxbrace import STATUS_NAMES, X_INDICES, dynamics_terms, load_controller, load_params, load_scenario
+from jaxbrace import STATUS_NAMES, X_INDICES, config_paths, dynamics_terms, load_controller, load_params
+from jaxbrace import load_scenario
 from jaxbrace import simulate, with_npic_gains
 
 from .paper import IN_VIVO_STIFFNESS as IN_VIVO
@@ -70,8 +71,8 @@ def run_table4(params, scenario):
     return rows, dict(x=x, fx=fx, t=np.asarray(traj.t))
 
 
-def run_sensitivity(params, gain_sets, scenario, log):
-    """Each unstated parameter varied alone; returns a list of result rows."""
+def run_sensitivity(params, gain_sets, scenario, log, quick=False):
+    """Each unstated parameter varied alone; returns a list of result rows (quick: baseline only)."""
     ctrl = params.controller
     desired = jnp.stack([ctrl.desired_mass, ctrl.desired_damping, ctrl.desired_stiffness], -1)
     variants = [("baseline", "-", params, scenario)]
@@ -95,6 +96,8 @@ def run_sensitivity(params, gain_sets, scenario, log):
     for d in (1.0, 3.0):
         variants.append(("move duration", f"{d:g} s", params, scenario._replace(move_duration=d)))
     variants.append(("e'' source", "difference", params, scenario._replace(acceleration_source="difference")))
+    if quick:
+        variants = variants[:1]
     rows = []
     for group, value, p, sc in variants:
         log(f"  sensitivity: {group} = {value}")
@@ -203,8 +206,13 @@ def _write_csv(path, rows):
             w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
-def run_reproduce(out_root="results", log=print):
-    """Run everything and write the files; returns a dict of the headline numbers."""
+def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
+    """Run everything and write the files; returns a dict of the headline numbers.
+
+    out_root: the results tree (writes `reproduction/` and `REPRODUCTION.md` in it);
+    config_dir: a folder of TOML files overriding the packaged configs (`jb.config_paths`);
+    quick: the sensitivity table keeps only its baseline row (~4x faster).
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -212,9 +220,10 @@ def run_reproduce(out_root="results", log=print):
     out_root = Path(out_root)
     out = out_root / "reproduction"
     out.mkdir(parents=True, exist_ok=True)
-    scenario = load_scenario(controller="npic")
-    params = load_params(dt=scenario.dt)
-    _, gain_sets, _ = load_controller(dt=scenario.dt)
+    paths = config_paths(config_dir)
+    scenario = load_scenario(paths["scenario"], controller="npic", controller_path=paths["controller"])
+    params = load_params(paths["brace"], paths["torso"], paths["controller"], dt=scenario.dt)
+    _, gain_sets, _ = load_controller(paths["controller"], dt=scenario.dt)
 
     log(f"[1/5] Table 5 runs: PIC, NPIC set 1, NPIC set 2 ({scenario.n_steps} steps, {scenario.integrator})")
     runs = run_table5(params, gain_sets, scenario)
@@ -258,7 +267,7 @@ def run_reproduce(out_root="results", log=print):
     _plot_table4(t4data, table4, out / "table4_force_displacement.png")
 
     log("[4/5] sensitivity to the unstated parameters")
-    sens = run_sensitivity(params, gain_sets, scenario, log)
+    sens = run_sensitivity(params, gain_sets, scenario, log, quick=quick)
     _write_csv(out / "sensitivity.csv", sens)
     variants = run_variants(params, scenario)
     _write_csv(out / "position_variants.csv", variants)
