@@ -1,13 +1,10 @@
-"""Command line: `python -m tuning <job>`; `python -m tuning all` regenerates everything
-under results/tuning/ (figures, CSVs, summary.json, REPORT.md).
+"""`jaxbrace tune JOB` (also `python -m tuning JOB`, `jaxbrace-tune JOB`): parse, run the
+jobs of `tuning/jobs.py`, save what they return under OUT/tuning/.
 
-Jobs: tune (gradient tuner vs CMA-ES vs the paper's gain sets, nominal patient),
-mc (Monte Carlo over patients), robust (expected-loss and CVaR tuning, held-out batch),
-sweep (torso stiffness x damping heat maps), landscape (gain grids, stability, K_d),
-pareto, report. Later jobs read the tuned gains from summary.json.
+`all` runs every job in order and writes REPORT.md. summary.json collects each job's
+entries and is rewritten (atomically) after every job.
 """
 
-import argparse
 import json
 import sys
 import time
@@ -16,473 +13,93 @@ from pathlib import Path
 import numpy as np
 
 import jaxbrace as jb
+from jaxbrace.experiments.files import write_bytes_atomic, write_csv, write_json
 
-from . import baselines, landscape, monte_carlo, pareto, report, sweeps
 from . import config as C
-from . import objective as O
-from . import params as P
-from .tuner import tune, _write_csv
+from . import jobs as J
 
-OUT = Path("results/tuning")
-JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "report")
+JOBS = J.JOBS
 
 
-def _log(msg):
-    print(f"[tuning {time.strftime('%H:%M:%S')}] {msg}", flush=True)
+def _read_summary(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:  # set aside, never block later jobs
+        aside = path.with_name(path.name + ".corrupt")
+        path.replace(aside)
+        print(f"[tuning] {path}: unreadable ({err.msg} at line {err.lineno}); moved to {aside.name}, "
+              "starting a fresh summary", file=sys.stderr)
+        return {}
 
 
-class Ctx:
-    """Config, nominal parameters, cached evaluators (one compile each) and the summary."""
+def _save_arrays(path: Path, arrays: dict):
+    import io
 
-    def __init__(self, cfg, out=OUT):
-        self.cfg, self.out = cfg, Path(out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.base = jb.load_params()
-        _, self.gain_sets, _ = jb.load_controller()
-        self.spec = P.make_spec(self.base.controller, P.DEFAULT_SPEC, cfg["ranges"])
-        self._evals = {}
-        self.path = self.out / "summary.json"
-        self.summary = json.loads(self.path.read_text()) if self.path.exists() else {}
-
-    def scenario(self, controller="npic"):
-        return C.scenario(self.cfg, controller)
-
-    def evaluator(self, controller="npic", chunk=None):
-        key = (controller, chunk)
-        if key not in self._evals:
-            self._evals[key] = O.BatchEvaluator(self.scenario(controller), self.cfg, chunk)
-        return self._evals[key]
-
-    def tuned_ctrl(self, key="nominal"):
-        tuned = self.summary.get("tune", {}).get("gradient", {}).get("gains") if key == "nominal" \
-            else self.summary.get("robust", {}).get(key, {}).get("gains")
-        if tuned is None:
-            raise SystemExit(f"no tuned gains '{key}' in {self.path}: run `python -m tuning tune` first")
-        return P.set_(self.spec, self.base.controller, np.concatenate([tuned[n] for n in self.spec.names]))
-
-    def controllers(self):
-        """name -> (scenario controller, ControllerParams) for PIC, NPIC set 1/2, tuned."""
-        c = self.base.controller
-        out = {"PIC": ("pic", c),
-               "NPIC set 1": ("npic", P.with_gain_set(c, self.gain_sets["set1"])),
-               "NPIC set 2": ("npic", P.with_gain_set(c, self.gain_sets["set2"]))}
-        if "tune" in self.summary:
-            out["NPIC tuned"] = ("npic", self.tuned_ctrl())
-        return out
-
-    def save(self):
-        self.summary["config"] = self.cfg
-        self.path.write_text(json.dumps(self.summary, indent=1, default=_json))
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes_atomic(path, buf.getvalue())
 
 
-def _json(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(type(o))
+def save(ctx: J.Context, output: J.JobOutput, summary_path: Path):
+    """Write a job's tables, arrays and summary entries, then draw its figures."""
+    for name, rows in output.tables.items():
+        write_csv(ctx.out / name, rows, float_format=None)
+    for name, arrays in output.arrays.items():
+        _save_arrays(ctx.out / name, arrays)
+    ctx.summary.update(output.summary)
+    ctx.summary["config"] = ctx.cfg
+    write_json(summary_path, ctx.summary)
+    for draw, args in output.figures:
+        draw(ctx.out, *args)
 
 
-def _gains(spec, x):
-    x, i, out = np.asarray(x), 0, {}
-    for n, s in zip(spec.names, spec.sizes):
-        out[n] = x[i:i + s].round(6).tolist()
-        i += s
-    return out
-
-
-def _to_within(history, key_x, target):
-    for row in history:
-        if row["best_loss"] <= target:
-            return row[key_x]
-    return None
-
-
-def job_tune(ctx: Ctx, resume=False):
-    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
-    tc = cfg["tuner"]
-    u0 = P.to_unit(spec, P.get(spec, P.with_gain_set(base.controller, ctx.gain_sets["set1"])))
-    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg)
-    vg = O.value_and_grad(f, tc.get("grad_mode", "rev"))
-    t = time.perf_counter()
-    (l0, _), _ = vg(u0)
-    compile_grad = time.perf_counter() - t
-    _log(f"gradient ({tc.get('grad_mode', 'rev')}) compiled in {compile_grad:.1f} s; start loss {float(l0):.4f}")
-    ck = ctx.out / "checkpoints" / "tune_nominal.pkl"
-    ck.parent.mkdir(exist_ok=True)
-    if ck.exists() and not resume:
-        ck.unlink()
-    res = tune(vg, spec, np.asarray(u0), tc, log_path=ctx.out / "tune_gradient.csv", checkpoint=str(ck))
-    _log(f"gradient: best loss {res.best_loss:.4f} after {len(res.history)} iterations, "
-         f"{res.state.elapsed_s:.1f} s")
-    # CMA-ES on the same loss and the same wall time (compile excluded for both)
-    ev_pop = ctx.evaluator("npic", chunk=int(cfg["cma"]["popsize"]))
-    t = time.perf_counter()
-    ev_pop(O.broadcast(base, 1))
-    compile_cma = time.perf_counter() - t
-    factor = float(cfg["cma"].get("time_factor", 1.0))
-    cm = baselines.cma_es(ev_pop, base, spec, np.asarray(u0), cfg, max_rollouts=10**6,
-                          max_seconds=max(factor * res.state.elapsed_s, 1.0))
-    same_time = [r for r in cm["history"] if r["time_s"] <= res.state.elapsed_s]
-    cma_at_equal_time = same_time[-1]["best_loss"] if same_time else float("nan")
-    _write_csv(ctx.out / "tune_cma.csv", cm["history"])
-    _log(f"CMA-ES: best loss {cm['best_loss']:.4f} after {cm['history'][-1]['rollouts']} rollouts")
-    sets = baselines.gain_set_losses(ev_pop, base, {"set1": ctx.gain_sets["set1"],
-                                                     "set2": ctx.gain_sets["set2"]})
-    best = min(res.best_loss, cm["best_loss"])
-    target = best + 0.01 * abs(best)
-    ctx.summary["tune"] = dict(
-        scenario=ctx.scenario("npic")._asdict(),
-        start="paper gain set 1",
-        gradient=dict(gains=_gains(spec, res.best_x), loss=res.best_loss,
-                      iterations=len(res.history), rollouts=len(res.history),
-                      seconds=res.state.elapsed_s, compile_s=compile_grad,
-                      backoffs=res.state.n_backoffs,
-                      rollouts_to_1pct=_to_within(res.history, "rollouts", target),
-                      seconds_to_1pct=_to_within(res.history, "time_s", target),
-                      final_terms={k: v for k, v in res.history[-1].items()
-                                   if k in ("position_mpe", "stiffness_mpe", "mass_mpe", "damping_mpe")}),
-        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"], time_factor=factor,
-                 best_loss_at_gradient_wall_time=cma_at_equal_time,
-                 rollouts=cm["history"][-1]["rollouts"], seconds=cm["history"][-1]["time_s"],
-                 compile_s=compile_cma,
-                 rollouts_to_1pct=_to_within(cm["history"], "rollouts", target),
-                 seconds_to_1pct=_to_within(cm["history"], "time_s", target)),
-        gain_sets=sets, best_loss_either=best)
-    # tuned gains on the same evaluator for the table
-    ctrl = P.set_(spec, base.controller, res.best_x)
-    loss, terms, m = ev_pop(O.broadcast(base._replace(controller=ctrl), 1))
-    ctx.summary["tune"]["gradient"]["eval"] = dict(
-        loss=float(loss[0]), terms={k: float(v[0]) for k, v in terms.items()},
-        position_mpe=np.asarray(m.position_mpe[0]).tolist(),
-        position_final_error_pct=np.asarray(m.position_final_error_pct[0]).tolist(),
-        stiffness_mpe=np.asarray(m.stiffness_mpe[0]).tolist(),
-        status=jb.STATUS_NAMES[int(m.status[0])])
-    ctx.save()
-    report.plot_tuning(ctx.out, res.history, cm["history"], sets, P.labels(spec))
-
-
-def job_mc(ctx: Ctx, n=None):
-    n = int(n or ctx.cfg["monte_carlo"]["n_patients"])
-    torsos = monte_carlo.sample_torsos(ctx.base.torso, n, ctx.cfg)
-    out, per = {}, {}
-    for name, (kind, ctrl) in ctx.controllers().items():
-        t = time.perf_counter()
-        (loss, terms, m), s = monte_carlo.run(ctx.evaluator(kind), ctx.base, torsos, ctrl, progress=True)
-        s["seconds_incl_compile"] = time.perf_counter() - t
-        out[name], per[name] = s, dict(loss=loss, position_mpe=np.mean(m.position_mpe, -1),
-                                       stiffness_mpe=np.mean(m.stiffness_mpe, -1),
-                                       peak_pressure_kpa=np.max(m.peak_pressure_kpa, -1),
-                                       status=m.status)
-        _log(f"MC {name}: {s['status_counts']} in {s['seconds_incl_compile']:.1f} s")
-    ctx.summary["monte_carlo"] = dict(n_patients=n, seed=ctx.cfg["patients"]["seed"],
-                                      scenario=ctx.scenario()._asdict(), results=out)
-    ctx.save()
-    report.plot_mc(ctx.out, per)
-    rows = []
-    for name, d in per.items():
-        for i in range(n):
-            rows.append(dict(controller=name, patient=i, **{k: float(v[i]) for k, v in d.items()}))
-    _write_csv(ctx.out / "monte_carlo_patients.csv", rows)
-
-
-def job_robust(ctx: Ctx):
-    import jax
-    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
-    rc = cfg["robust"]
-    train = monte_carlo.sample_torsos(base.torso, int(rc["n_train"]), cfg)
-    held = monte_carlo.sample_torsos(base.torso, int(rc["n_heldout"]), cfg,
-                                     seed=cfg["patients"]["heldout_seed"])
-    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg, torsos=train)
-    vgw = O.value_and_grad(f, "rev")
-    u0 = np.asarray(P.to_unit(spec, P.get(spec, ctx.tuned_ctrl("nominal"))))  # warm start
-    tc = dict(cfg["tuner"], max_iters=int(rc["max_iters"]),
-              learning_rate=float(rc.get("learning_rate", cfg["tuner"]["learning_rate"])))
-    out = {}
-    for risk in ("mean", "cvar"):
-        w = O.risk_weights(int(rc["n_train"]), risk, float(rc["cvar_alpha"]))
-        t = time.perf_counter()
-        res = tune(lambda u: vgw(u, w), spec, u0, tc, log_path=ctx.out / f"robust_{risk}.csv")
-        out[risk] = dict(gains=_gains(spec, res.best_x), train_loss=res.best_loss,
-                         iterations=len(res.history), seconds_incl_compile=time.perf_counter() - t)
-        _log(f"robust {risk}: train loss {res.best_loss:.4f}")
-    ctx.summary["robust"] = out
-    ev = ctx.evaluator("npic")
-    table = {}
-    cands = {"NPIC set 1": P.with_gain_set(base.controller, ctx.gain_sets["set1"]),
-             "NPIC set 2": P.with_gain_set(base.controller, ctx.gain_sets["set2"]),
-             "tuned nominal": ctx.tuned_ctrl("nominal"),
-             "tuned mean": ctx.tuned_ctrl("mean"), "tuned CVaR90": ctx.tuned_ctrl("cvar")}
-    alpha = float(rc["cvar_alpha"])
-    # every candidate on train + held-out patients in one batch (no padding per split)
-    nt, nh = int(rc["n_train"]), int(rc["n_heldout"])
-    both = jax.tree.map(lambda a, b: np.concatenate([a, b]), train, held)
-    batch = jax.tree.map(lambda *a: np.concatenate(a),
-                         *[monte_carlo.patient_params(base, both, c) for c in cands.values()])
-    loss_all, _, m_all = ev(batch)
-    for j, name in enumerate(cands):
-        for split, sl in (("train", slice(0, nt)), ("heldout", slice(nt, nt + nh))):
-            off = j * (nt + nh)
-            idx = np.arange(off + sl.start, off + sl.stop)
-            loss = loss_all[idx]
-            st = np.asarray(m_all.status)[idx]
-            ok = st != jb.STATUS_DIVERGED
-            k = max(1, int(round((1 - alpha) * len(loss))))
-            pm = np.asarray(m_all.position_mpe)[idx][ok]
-            sm = np.asarray(m_all.stiffness_mpe)[idx][ok]
-            table.setdefault(name, {})[split] = dict(
-                n=int(len(loss)), mean_loss=float(np.mean(loss)),
-                cvar90_loss=float(np.mean(np.sort(loss)[-k:])), n_diverged=int(np.sum(~ok)),
-                mean_loss_ok=float(np.mean(loss[ok])) if ok.any() else None,
-                position_mpe_mean=float(pm.mean()) if ok.any() else None,
-                stiffness_mpe_mean=float(sm.mean()) if ok.any() else None)
-    ctx.summary["robust"]["evaluation"] = table
-    ctx.summary["robust"]["n_train"], ctx.summary["robust"]["n_heldout"] = int(rc["n_train"]), int(rc["n_heldout"])
-    ctx.save()
-
-
-def job_sweep(ctx: Ctx, n=20):
-    ks = np.linspace(1000.0, 6000.0, n)
-    cs = np.linspace(20.0, 400.0, n)
-    res = {}
-    for name in ("PIC", "NPIC set 1"):
-        kind, ctrl = ctx.controllers()[name]
-        t = time.perf_counter()
-        res[name] = sweeps.sweep(ctx.evaluator(kind), ctx.base, ks, cs, ctrl)
-        _log(f"sweep {name}: {n}x{n} in {time.perf_counter() - t:.1f} s")
-    np.savez(ctx.out / "sweep.npz", **{f"{k}|{f}": v for k, d in res.items() for f, v in d.items()})
-    ctx.summary["sweep"] = {name: dict(
-        grid=f"{n}x{n}", stiffness_n_per_m=[ks[0], ks[-1]], damping_ns_per_m=[cs[0], cs[-1]],
-        position_mpe_range=[float(np.min(d["position_mpe"])), float(np.max(d["position_mpe"]))],
-        final_error_range=[float(np.min(d["position_final_error_pct"])), float(np.max(d["position_final_error_pct"]))],
-        impedance_mpe_range=[float(np.min(d["impedance_mpe"])), float(np.max(d["impedance_mpe"]))],
-        n_diverged=int(np.sum(d["status"] == jb.STATUS_DIVERGED)))
-        for name, d in res.items()}
-    ctx.save()
-    report.plot_sweep(ctx.out, res)
-
-
-def job_landscape(ctx: Ctx):
-    ev = ctx.evaluator("npic")
-    base = ctx.base
-    ks = np.round(np.concatenate([np.linspace(-2.0, 2.0, 41), [5.0, 20.0, 100.0, 400.0]]), 6)
-    t = time.perf_counter()
-    tied = landscape.tied(ev, base, ks)
-    vals = np.linspace(-1.5, 1.5, 13)
-    pr = landscape.pairs(ev, base, vals)
-    kds = np.geomspace(500.0, 1e5, 16)
-    kd = {"PIC": landscape.desired_stiffness(ctx.evaluator("pic"), base, kds),
-          "NPIC set 1": landscape.desired_stiffness(ev, base, kds, ctx.controllers()["NPIC set 1"][1])}
-    _log(f"landscape in {time.perf_counter() - t:.1f} s")
-    lo, hi = landscape.stable_interval(ks, tied["status"])
-    ok = tied["status"] != jb.STATUS_DIVERGED
-    fin = tied["position_final_error_pct"].mean(-1)
-    mpe = tied["position_mpe"].mean(-1)
-    np.savez(ctx.out / "landscape.npz", **{f"tied|{k}": v for k, v in tied.items()},
-             **{f"pairs|{p}|{k}": v for p, d in pr.items() if p != "values" for k, v in d.items()},
-             pair_values=vals, **{f"kd|{c}|{k}": v for c, d in kd.items() for k, v in d.items()})
-    _write_csv(ctx.out / "landscape_tied.csv", [dict(
-        k=float(k), status=jb.STATUS_NAMES[int(s)], position_mpe=float(a), final_error_pct=float(b),
-        stiffness_mpe=float(c), impedance_mpe=float(d), peak_pressure_kpa=float(e))
-        for k, s, a, b, c, d, e in zip(ks, tied["status"], mpe, fin, tied["stiffness_mpe"].mean(-1),
-                                       tied["impedance_mpe"].mean(-1), tied["peak_pressure_kpa"].max(-1))])
-    _write_csv(ctx.out / "landscape_kd.csv", [dict(
-        controller=c, kd=float(x), steady_state_pct=float(ss), status=jb.STATUS_NAMES[int(s)],
-        final_error_pct=float(fe), position_mpe=float(pm), peak_force_n=float(pf), peak_pressure_kpa=float(pp))
-        for c, d in kd.items() for x, ss, s, fe, pm, pf, pp in zip(
-            d["kd"], d["steady_state_pct"], d["status"], d["position_final_error_pct"].mean(-1),
-            d["position_mpe"].mean(-1), d["peak_force"].max(-1), d["peak_pressure_kpa"].max(-1))])
-    ctx.summary["landscape"] = dict(
-        tied_stable_interval=[lo, hi],
-        tied_grid=[float(ks[0]), float(ks[40]), 41], tied_extra=ks[41:].tolist(),
-        tied_status={str(k): jb.STATUS_NAMES[int(s)] for k, s in zip(ks, tied["status"])},
-        tied_final_error_pct_over_stable=[float(np.min(fin[ok])), float(np.max(fin[ok]))],
-        tied_position_mpe_over_stable=[float(np.min(mpe[ok])), float(np.max(mpe[ok]))],
-        tied_stiffness_mpe_over_stable=[float(np.min(tied["stiffness_mpe"].mean(-1)[ok])),
-                                        float(np.max(tied["stiffness_mpe"].mean(-1)[ok]))],
-        pairs_n_diverged={p: int(np.sum(d["status"] == jb.STATUS_DIVERGED)) for p, d in pr.items() if p != "values"},
-        pairs_grid=[float(vals[0]), float(vals[-1]), len(vals)],
-        kd={c: dict(kd=d["kd"].round(2).tolist(), steady_state_pct=d["steady_state_pct"].round(3).tolist(),
-                    final_error_pct=d["position_final_error_pct"].mean(-1).round(3).tolist(),
-                    peak_pressure_kpa=d["peak_pressure_kpa"].max(-1).round(2).tolist(),
-                    status=[jb.STATUS_NAMES[int(s)] for s in d["status"]]) for c, d in kd.items()})
-    ctx.save()
-    report.plot_landscape(ctx.out, tied, pr, kd)
-
-
-def job_pareto(ctx: Ctx):
-    lz = np.load(ctx.out / "landscape.npz")
-    xs, ys, labels = [], [], []
-    kd0 = float(ctx.base.controller.desired_stiffness[0])
-    fin_x, fin_y = [], []  # final position error (%), final |K_d - K^| / K_d (%), per ring
-    for pre in ["tied"] + [f"pairs|{p}" for p in ("k1-k2", "k1-k3", "k2-k3")]:
-        if f"{pre}|stiffness_final" in lz:
-            st = lz[f"{pre}|status"].ravel()
-            ok = st != jb.STATUS_DIVERGED
-            fin_x += list(lz[f"{pre}|position_final_error_pct"].reshape(-1, 3)[ok].ravel())
-            fin_y += list((np.abs(kd0 - lz[f"{pre}|stiffness_final"]) / kd0 * 100).reshape(-1, 3)[ok].ravel())
-    ok_t = lz["tied|status"] != jb.STATUS_DIVERGED
-    xs += list(lz["tied|position_mpe"].mean(-1)[ok_t])
-    ys += list(lz["tied|impedance_mpe"].mean(-1)[ok_t])
-    labels += [f"tied k={k:g}" for k in lz["tied|k"][ok_t]]
-    for p in ("k1-k2", "k1-k3", "k2-k3"):
-        st = lz[f"pairs|{p}|status"].ravel()
-        ok = st != jb.STATUS_DIVERGED
-        xs += list(lz[f"pairs|{p}|position_mpe"].reshape(-1, 3).mean(-1)[ok])
-        ys += list(lz[f"pairs|{p}|impedance_mpe"].reshape(-1, 3).mean(-1)[ok])
-        labels += [f"{p} grid"] * int(ok.sum())
-    ev = ctx.evaluator("npic")
-    points = {}
-    for name, (kind, ctrl) in ctx.controllers().items():
-        if kind != "npic":
-            continue
-        loss, terms, m = ev(O.broadcast(ctx.base._replace(controller=ctrl), 1))
-        imp = float(np.mean((m.mass_mpe + m.damping_mpe + m.stiffness_mpe) / 3))
-        points[name] = dict(position_mpe=float(np.mean(m.position_mpe)), impedance_mpe=imp,
-                            final_error_pct=float(np.mean(m.position_final_error_pct)),
-                            final_stiffness_error_pct=float(np.mean(np.abs(kd0 - m.stiffness_final) / kd0 * 100)),
-                            status=jb.STATUS_NAMES[int(m.status[0])])
-        if int(m.status[0]) != jb.STATUS_DIVERGED:
-            xs.append(points[name]["position_mpe"]), ys.append(imp), labels.append(name)
-    traced = _pareto_traced(ctx) if ctx.cfg.get("pareto", {}).get("weights") else []
-    for t in traced:
-        xs.append(t["position_mpe"]), ys.append(t["impedance_mpe"]), labels.append(f"tuned w={t['w_position']}")
-    xs, ys = np.asarray(xs), np.asarray(ys)
-    front = pareto.nondominated(xs, ys)
-    w = np.linspace(0, 1, 11)
-    picks = pareto.weight_sweep(xs, ys, w)
-    kt, kd = float(ctx.base.torso.stiffness[0, 0]), float(ctx.base.controller.desired_stiffness[0])
-    meets = [labels[i] for i in range(len(xs)) if xs[i] < 4.0 and ys[i] < 1.0]
-    ctx.summary["pareto"] = dict(
-        n_points=int(len(xs)), front=[dict(label=labels[i], position_mpe=float(xs[i]),
-                                           impedance_mpe=float(ys[i])) for i in front],
-        weight_sweep=[dict(w_position=float(a), label=labels[i], position_mpe=float(xs[i]),
-                           impedance_mpe=float(ys[i])) for a, i in zip(w, picks)],
-        paper_points=points, traced=traced, steady_state_final_error_pct=100 * kt / (kt + kd),
-        meets_design_criteria=meets)
-    ctx.save()
-    eps = np.linspace(0.005, 0.95, 400)
-    bound = np.abs(kd - kt * (1 - eps) / eps) / kd * 100  # K^ = F/e = K_T (1 - eps) / eps
-    ctx.summary["pareto"]["steady_state_relation"] = (
-        "consistent RLS at steady state: K^ = F/e = K_T (1 - eps) / eps with eps the final position "
-        "error fraction, so final K^ error = |K_d - K_T (1 - eps)/eps| / K_d; zero only at "
-        f"eps = K_T/(K_T+K_d); at eps = 4 % it is {float(np.abs(kd - kt * 0.96 / 0.04) / kd * 100):.0f} %")
-    ctx.save()
-    report.plot_pareto(ctx.out, xs, ys, front, picks, points, 100 * kt / (kt + kd), traced,
-                       final=(np.asarray(fin_x), np.asarray(fin_y), 100 * eps, bound))
-
-
-def _pareto_traced(ctx: Ctx) -> list:
-    """Gradient tuning of K1-K3 for each weight w of position against impedance error.
-
-    The weight is a traced argument, so one compiled gradient serves every w."""
-    import jax
-    import jax.numpy as jnp
-    from . import losses as L
-    cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
-    sc = ctx.scenario("npic")
-    pen = {k: cfg["loss"][k] for k in ("pressure", "actuator_force", "stroke", "divergence")}
-
-    def f(u, w):
-        ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
-        p = base._replace(controller=ctrl)
-        from .rollout import rollout
-        terms = L.loss_terms(rollout(p, sc), p, sc, cfg["limits"]["pressure_kpa"])
-        imp = (terms["mass_mpe"] + terms["damping_mpe"] + terms["stiffness_mpe"]) / 3
-        loss = w * terms["position_mpe"] + (1 - w) * imp + L.total(terms, pen)
-        return loss, dict(terms, impedance_mpe=imp, n_diverged=terms["diverged"],
-                          loss_per_patient=loss[None])
-
-    vg = jax.jit(jax.value_and_grad(f, has_aux=True))
-    u0 = np.asarray(P.to_unit(spec, P.get(spec, P.with_gain_set(base.controller, ctx.gain_sets["set1"]))))
-    tc = dict(cfg["tuner"], max_iters=int(cfg["pareto"].get("max_iters", 12)))
-    out = []
-    for w in cfg["pareto"]["weights"]:
-        res = tune(lambda u: vg(u, jnp.asarray(float(w))), spec, u0, tc,
-                   log_path=ctx.out / f"pareto_w{w}.csv")
-        (_, aux), _ = vg(jnp.asarray(res.best_u), jnp.asarray(float(w)))
-        out.append(dict(w_position=float(w), gains=_gains(spec, res.best_x), loss=res.best_loss,
-                        position_mpe=float(aux["position_mpe"]), impedance_mpe=float(aux["impedance_mpe"]),
-                        stiffness_mpe=float(aux["stiffness_mpe"]), mass_mpe=float(aux["mass_mpe"]),
-                        damping_mpe=float(aux["damping_mpe"])))
-        _log(f"pareto w={w}: position {out[-1]['position_mpe']:.3f} %, impedance {out[-1]['impedance_mpe']:.3f} %")
-    return out
-
-
-def job_criteria(ctx: Ctx):
-    """Can any setting meet the paper's criteria (position MPE < 4 %, every impedance MPE
-    < 1 %) at once? Gains (set 1, tuned) x desired stiffness (3500, 70000 N/m: the
-    K_d with K_T / (K_T + K_d) < 4 %) x RLS start (theta0 = 0 as configured, or theta0 =
-    [M_d, C_d, K_d] with P(0) = 1e-6 P(0): an estimator that starts at the answer)."""
-    import itertools
-    base = ctx.base
-    c0 = base.controller
-    gains = {"set 1": P.with_gain_set(c0, ctx.gain_sets["set1"]), "tuned": ctx.tuned_ctrl()}
-    rows, ctrls = [], []
-    for (gname, c), kd, start in itertools.product(gains.items(), (3500.0, 70000.0), ("zero", "desired")):
-        c = c._replace(desired_stiffness=np.full(3, kd))
-        if start == "desired":
-            th = np.stack([c.desired_mass, c.desired_damping, c.desired_stiffness], -1)
-            c = c._replace(rls=c.rls._replace(theta0=th, covariance0=c.rls.covariance0 * 1e-6,
-                                              covariance_max_trace=c.rls.covariance_max_trace * 1e-6))
-        ctrls.append(c)
-        rows.append(dict(gains=gname, kd=kd, rls_start=start))
-    import jax
-    batch = O.broadcast(base, len(ctrls))._replace(controller=jax.tree.map(lambda *a: np.stack(a), *ctrls))
-    loss, terms, m = ctx.evaluator("npic")(batch)
-    for i, r in enumerate(rows):
-        r.update(status=jb.STATUS_NAMES[int(m.status[i])],
-                 position_mpe=float(np.mean(m.position_mpe[i])),
-                 final_error_pct=float(np.mean(m.position_final_error_pct[i])),
-                 mass_mpe=float(np.mean(m.mass_mpe[i])), damping_mpe=float(np.mean(m.damping_mpe[i])),
-                 stiffness_mpe=float(np.mean(m.stiffness_mpe[i])),
-                 peak_pressure_kpa=float(np.max(m.peak_pressure_kpa[i])))
-        r["meets_criteria"] = bool(r["status"] != "diverged" and r["position_mpe"] < 4 and
-                                   max(r["mass_mpe"], r["damping_mpe"], r["stiffness_mpe"]) < 1)
-        _log(f"criteria {r}")
-    _write_csv(ctx.out / "criteria.csv", rows)
-    ctx.summary["criteria"] = rows
-    ctx.save()
-
-
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m tuning", description=__doc__.splitlines()[0])
-    ap.add_argument("job", choices=JOBS + ("all",))
-    ap.add_argument("--config", default=None, help="tuning config TOML (default tuning/config.toml)")
-    ap.add_argument("--out", default=str(OUT))
-    ap.add_argument("--resume", action="store_true", help="tune: resume from the checkpoint")
-    ap.add_argument("--patients", type=int, default=None, help="mc: number of patients")
-    ap.add_argument("--devices", type=int, default=None,
-                    help="XLA CPU devices to split patient batches over (default: one per core)")
-    args = ap.parse_args(argv)
-    n_devices = jb.use_cpu_devices(args.devices)  # before any JAX computation
+def run_jobs(job, out_root="results", config_dir=None, quick=False, seed=None, resume=False,
+             patients=None) -> int:
+    """Run one job (or `all`); returns the exit code."""
+    paths = jb.config_paths(config_dir)
+    cfg = C.load(paths["tuning"])
+    if quick:
+        cfg = C.with_overrides(cfg, **J.QUICK)
+    if seed is not None:
+        cfg = C.with_overrides(cfg, patients=dict(seed=int(seed)))
+    out = Path(out_root) / "tuning"
+    out.mkdir(parents=True, exist_ok=True)
+    summary_path = out / "summary.json"
+    ctx = J.Context(cfg, out, _read_summary(summary_path), paths)
     import faulthandler
     import signal
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>` prints every thread's stack (hangs)
         faulthandler.register(signal.SIGUSR1, all_threads=True)
-    ctx = Ctx(C.load(args.config), args.out)
-    jobs = JOBS if args.job == "all" else (args.job,)
-    _log(f"{n_devices} XLA CPU device(s)")
+    jobs = JOBS if job == "all" else (job,)
+    import jax
+
+    J.log(f"{len(jax.devices())} XLA CPU device(s)")
     t_all = time.perf_counter()
-    for job in jobs:
+    for name in jobs:
         t = time.perf_counter()
-        _log(f"job {job} ...")
-        if job == "tune":
-            job_tune(ctx, resume=args.resume)
-        elif job == "mc":
-            job_mc(ctx, args.patients)
-        elif job == "report":
-            report.write_report(ctx.out, ctx.summary)
+        J.log(f"job {name} ...")
+        if name == "tune":
+            output = J.job_tune(ctx, resume=resume)
+        elif name == "mc":
+            output = J.job_mc(ctx, patients)
         else:
-            globals()[f"job_{job}"](ctx)
-        ctx.summary.setdefault("runtimes_s", {})[job] = round(time.perf_counter() - t, 1)
-        ctx.save()
-        _log(f"job {job} done in {time.perf_counter() - t:.1f} s")
-    if args.job == "all":
+            output = getattr(J, f"job_{name}")(ctx)
+        ctx.summary.setdefault("runtimes_s", {})[name] = round(time.perf_counter() - t, 1)
+        save(ctx, output, summary_path)
+        J.log(f"job {name} done in {time.perf_counter() - t:.1f} s")
+    if job == "all":
         ctx.summary["runtimes_s"]["all"] = round(time.perf_counter() - t_all, 1)
-        ctx.save()
-        report.write_report(ctx.out, ctx.summary)
+        save(ctx, J.job_report(ctx), summary_path)
     return 0
+
+
+def main(argv=None) -> int:
+    """`python -m tuning JOB [options]`: the same as `jaxbrace tune JOB [options]`."""
+    from jaxbrace.experiments.cli import main as jaxbrace_main
+
+    return jaxbrace_main(["tune", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

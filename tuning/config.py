@@ -10,7 +10,7 @@ CONFIG_PATH = Path(__file__).with_name("config.toml")
 
 
 def load(path=None) -> dict:
-    """The tuning config as a dict (`None` = tuning/config.toml)."""
+    """The tuning config as a dict (`None` = tuning/config.toml; `--config DIR` gives DIR/tuning.toml)."""
     with open(path or CONFIG_PATH, "rb") as f:
         cfg = tomllib.load(f)
     for section in ("scenario", "loss", "limits", "tuner", "ranges", "patients"):

@@ -7,14 +7,13 @@ together) in vmapped chunks of fixed size, so one compile serves every batch.
 """
 
 
-import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 import jaxbrace as jb
+from jaxbrace.experiments.progress import Progress
 
 from . import losses
 from . import params as P
@@ -131,15 +130,15 @@ class BatchEvaluator:
         as numpy arrays. progress: print one line per chunk to stderr."""
         n = jax.tree.leaves(batch)[0].shape[0]
         outs = []
-        start = time.perf_counter()
+        bar = Progress(n, "rollouts", "rollout") if progress else None
         for s in range(0, n, self.chunk):
-            if progress and s:
-                rate = s / (time.perf_counter() - start)
-                print(f"  {s}/{n} rollouts, {rate:.1f}/s, ~{(n - s) / rate:.0f} s left",
-                      file=sys.stderr, flush=True)
             idx = np.minimum(np.arange(s, s + self.chunk), n - 1)  # pad with the last one
             part = jb.shard_batch(jax.tree.map(lambda a: a[idx], batch))
             outs.append(jax.device_get(self._fn(part)))
+            if bar is not None:
+                bar.update(min(self.chunk, n - s))
+        if bar is not None:
+            bar.close()
         self.rollouts += n
         out = jax.tree.map(lambda *a: np.concatenate(a)[:n], *outs)
         return out

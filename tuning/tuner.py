@@ -10,10 +10,8 @@ wall time, rollouts) and, with `checkpoint`, a pickle from which a killed run re
 to the same result (the state is the whole of what the next step depends on).
 """
 
-import csv
 import os
 import pickle
-import sys
 import time
 from typing import NamedTuple
 
@@ -21,6 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+
+from jaxbrace.experiments.files import write_csv
+from jaxbrace.experiments.progress import Progress
 
 from . import params as P
 
@@ -56,12 +57,6 @@ def _optimizer(cfg):
         learning_rate=float(cfg["learning_rate"]))
 
 
-def _bar(i, n, loss, width=24):
-    done = int(width * i / max(n, 1))
-    sys.stderr.write(f"\r  [{'#' * done}{'.' * (width - done)}] {i}/{n} loss {loss:.6g}")
-    sys.stderr.flush()
-
-
 def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progress=True,
          stop_after=None) -> TuneResult:
     """Minimise with `vg(u) -> ((loss, aux), grad)` from u0.
@@ -82,6 +77,7 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         state = TunerState(u0, opt.init(jnp.asarray(u0)), 0, np.inf, u0, 0, 1.0, 0, 0.0, False)
     labels = P.labels(spec)
     calls = 0
+    bar = Progress(max_iters - state.iteration, "tune", "iteration") if progress else None
     while not state.done and state.iteration < max_iters:
         if stop_after is not None and calls >= stop_after:
             break
@@ -124,26 +120,18 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         row.update(dict(zip(labels, np.asarray(P.to_physical(spec, u_eval)).tolist())))
         history.append(row)
         if log_path:
-            _write_csv(log_path, history)
+            write_csv(log_path, history, float_format=None)
         if checkpoint:
             tmp = checkpoint + ".tmp"
             with open(tmp, "wb") as f:
                 pickle.dump(dict(state=jax.device_get(state), history=history), f)
             os.replace(tmp, checkpoint)
-        if progress:
-            _bar(it, max_iters, loss)
+        if bar is not None:
+            bar.update(note=f"loss {loss:.6g}")
         calls += 1
-    if progress:
-        sys.stderr.write("\n")
+    if bar is not None:
+        bar.close()
     best_x = np.asarray(P.to_physical(spec, jnp.asarray(state.best_u)))
     return TuneResult(np.asarray(state.best_u), best_x, float(state.best_loss), history, state)
 
 
-def _write_csv(path, rows):
-    keys = list(rows[0].keys())
-    for r in rows[1:]:
-        keys += [k for k in r if k not in keys]
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(rows)

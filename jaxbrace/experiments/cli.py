@@ -1,30 +1,148 @@
-"""jaxbrace command line: `jaxbrace reproduce` (the paper's experiments), `jaxbrace hold` (open loop)."""
+"""The `jaxbrace` command line (also `python -m jaxbrace`): one command per job.
+
+Every command takes the same flags: `--out DIR` is the root of the results tree (each
+command writes its own subfolder of it), `--config DIR` a folder of TOML files that
+override the packaged defaults (`brace.toml`, `torso.toml`, `controller.toml`,
+`scenario.toml`, `tuning.toml`; see `jb.config_paths`), `--devices N` the number of XLA
+CPU devices that patient batches are split over (default: one per core); `--quick` and
+`--seed` where a smaller run or a seed makes sense. Numbers are checked when parsed.
+"""
 
 import argparse
+import importlib.metadata
+import sys
+from pathlib import Path
+
+# name -> (one-line help, writes to, takes --quick, takes --seed)
+COMMANDS = {
+    "reproduce": ("the paper's Tables 4-5 and Figures 7-14 on the analytic model",
+                  "OUT/reproduction/, OUT/REPRODUCTION.md", True, False),
+    "hold": ("open-loop feedforward of the -12 mm move and its instability", "OUT/hold/", False, False),
+    "twin": ("the MuJoCo/MJX twin: cross-check, FE torso, throughput", "OUT/mujoco/", True, False),
+    "tune": ("gain tuning, Monte Carlo, sweeps, landscape, Pareto (a JOB of tuning/)", "OUT/tuning/",
+             True, True),
+    "bench": ("benchmark of the closed-loop rollout against its peers", "OUT/bench/", True, False),
+}
 
 
-def main(argv=None):
-    parser = argparse.ArgumentParser(prog="jaxbrace", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-    hold = sub.add_parser("hold", help="open-loop rollout holding the -12 mm pose (results/hold/)")
-    hold.add_argument("--out", default="results/hold")
-    hold.add_argument("--brace", default=None, help="brace TOML (default configs/brace.toml)")
-    hold.add_argument("--torso", default=None, help="torso TOML (default configs/torso.toml)")
-    hold.add_argument("--scenario", default=None, help="scenario TOML (default configs/scenario.toml)")
-    rep = sub.add_parser("reproduce", help="the paper's Tables 4-5 and Figures 7-14 (results/reproduction/, "
-                                           "results/REPRODUCTION.md)")
-    rep.add_argument("--out", default="results")
-    args = parser.parse_args(argv)
+def _version() -> str:
+    try:
+        return importlib.metadata.version("jaxbrace")
+    except importlib.metadata.PackageNotFoundError:  # run from a checkout without install
+        return "unknown (not installed)"
 
-    if args.command == "hold":
-        from .hold import run_hold
 
-        run_hold(args.out, args.brace, args.torso, args.scenario)
-    elif args.command == "reproduce":
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def nonnegative_int(text: str) -> int:
+    """argparse type: an integer >= 0 (seeds)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number >= 0, got {text!r}") from None
+    if not 0 <= value < 2**32:
+        raise argparse.ArgumentTypeError(f"must be in [0, 2^32), got {value}")
+    return value
+
+
+def out_root(text: str) -> Path:
+    """argparse type: a folder that exists or can be made (not a file)."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is a file, not a folder")
+    return path
+
+
+def config_dir(text: str) -> Path:
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text} is not a folder of TOML files")
+    return path
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jaxbrace", description=__doc__.split("\n\n")[0],
+        epilog="Run `jaxbrace COMMAND --help` for a command's options.")
+    parser.add_argument("--version", action="version", version=f"jaxbrace {_version()}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name, (text, writes, quick, seed) in COMMANDS.items():
+        p = sub.add_parser(name, help=f"{text} ({writes})", description=f"{text}. Writes {writes}.")
+        if name == "tune":
+            from tuning.jobs import JOBS
+
+            p.add_argument("job", choices=JOBS + ("all",), help="which tuning job; `all` runs every one "
+                           "in order and writes REPORT.md")
+            p.add_argument("--resume", action="store_true", help="tune: continue from the checkpoint")
+            p.add_argument("--patients", type=positive_int, default=None,
+                           help="mc: number of patients (default: tuning.toml)")
+        p.add_argument("--out", type=out_root, default=Path("results"),
+                       help="root of the results tree (default: ./results)")
+        p.add_argument("--config", type=config_dir, default=None,
+                       help="folder of TOML files overriding the packaged configs")
+        p.add_argument("--devices", type=positive_int, default=None,
+                       help="XLA CPU devices to split patient batches over (default: one per core)")
+        if quick:
+            p.add_argument("--quick", action="store_true", help="a smaller, faster run")
+        if seed:
+            p.add_argument("--seed", type=nonnegative_int, default=None,
+                           help="patient-sampling seed (default: the config's)")
+    return parser
+
+
+def _log(message: str):
+    print(message, flush=True)
+
+
+def run(args) -> int:
+    import jaxbrace as jb
+
+    jb.use_cpu_devices(args.devices)  # before any JAX computation
+    if args.command == "reproduce":
         from .reproduce import run_reproduce
 
-        run_reproduce(args.out, log=lambda m: print(m, flush=True))
+        run_reproduce(args.out, config_dir=args.config, quick=args.quick, log=_log)
+    elif args.command == "hold":
+        from .hold import run_hold
+
+        run_hold(args.out, config_dir=args.config)
+    elif args.command == "twin":
+        from .twin_report import run_twin
+
+        run_twin(args.out, config_dir=args.config, quick=args.quick, log=_log)
+    elif args.command == "bench":
+        from .bench import run_bench
+
+        run_bench(args.out, quick=args.quick, devices=args.devices, log=_log)
+    elif args.command == "tune":
+        from tuning.cli import run_jobs
+
+        return run_jobs(args.job, out_root=args.out, config_dir=args.config, quick=args.quick,
+                        seed=args.seed, resume=args.resume, patients=args.patients)
+    return 0
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    import jaxbrace as jb
+
+    from .files import MissingPrerequisite
+
+    try:
+        return run(args)
+    except (jb.ConfigError, MissingPrerequisite) as err:  # a bad input: one line, no traceback
+        print(f"jaxbrace {args.command}: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

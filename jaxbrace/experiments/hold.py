@@ -9,15 +9,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbrace import (
-    State, cubic_trajectory, inverse_dynamics, leg_lengths, load_config, load_scenario_dict,
+    State, config_paths, cubic_trajectory, inverse_dynamics, leg_lengths, load_config, load_scenario_dict,
     load_torso, open_loop_growth_rate, rollout,
 )
 
 
-def run_hold(out_dir="results/hold", brace_path=None, torso_path=None, scenario_path=None):
-    """Run the open-loop hold; writes hold.csv, hold.png and summary.md to out_dir."""
-    brace, torso = load_config(brace_path), load_torso(torso_path)
-    _, _, sc = load_scenario_dict(scenario_path)
+def run_hold(out_root="results", config_dir=None):
+    """Run the open-loop hold; writes hold.csv, hold.png and summary.md to `out_root/hold/`.
+
+    config_dir: a folder of TOML files overriding the packaged configs (`jb.config_paths`).
+    """
+    paths = config_paths(config_dir)
+    brace, torso = load_config(paths["brace"]), load_torso(paths["torso"])
+    _, _, sc = load_scenario_dict(paths["scenario"])
     dt, n = sc["dt"], sc["n_steps"]
     t = np.arange(n) * dt
     q_d, qd_d, qdd_d = cubic_trajectory(jnp.asarray(sc["displacement"]), sc["move_duration"], t)
@@ -32,7 +36,7 @@ def run_hold(out_dir="results/hold", brace_path=None, torso_path=None, scenario_
     leaves = np.nonzero(err_mm > 1.0)[0]
     t_leave = float(t[leaves[0]]) if leaves.size else None
 
-    out = Path(out_dir)
+    out = Path(out_root) / "hold"
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "hold.csv", "w", newline="") as f:
         w = csv.writer(f)
@@ -81,8 +85,9 @@ def run_hold(out_dir="results/hold", brace_path=None, torso_path=None, scenario_
         f"- Largest translation error: {err_mm.max():.3g} mm; first above 1 mm at "
         f"t = {t_leave if t_leave is not None else 'never'} s.",
         "",
-        "The forces are right: during the move the rollout tracks the desired motion to a few",
-        "micrometres (the forces are held constant over each step, the motion is not),",
+        f"The forces are right: during the move the rollout tracks the desired motion to "
+        f"{err_mm[t <= sc['move_duration']].max() * 1e3:.3g} um",
+        "(the forces are held constant over each step, the motion is not),",
         "but the held pose is an unstable equilibrium: constant leg forces have negative",
         "geometric stiffness in rotation, larger than the torso's rotational stiffness, so",
         "round-off grows until the brace leaves the pose. Feedback (IDC, PIC) is needed.",

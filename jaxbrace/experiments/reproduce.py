@@ -5,8 +5,6 @@ PIC is run as NPIC with K1 = K2 = K3 = 0, which is the same controller (tested i
 tests/test_closed_loop.py) and shares one compiled rollout with both gain sets.
 """
 
-import csv
-import json
 import time
 from pathlib import Path
 
@@ -18,6 +16,7 @@ from jaxbrace import STATUS_NAMES, X_INDICES, config_paths, dynamics_terms, load
 from jaxbrace import load_scenario
 from jaxbrace import simulate, with_npic_gains
 
+from .files import write_csv, write_json
 from .paper import IN_VIVO_STIFFNESS as IN_VIVO
 from .paper import RINGS, SGP, TABLE4_EQ40_MEAN as PAPER_TABLE4
 from .paper import TABLE5 as PAPER_TABLE5
@@ -198,12 +197,6 @@ def _plot_table4(data, rows, path):
     plt.close(fig)
 
 
-def _write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
 
 
 def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
@@ -245,14 +238,14 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
                 ))
     table5_columns = ["ring", "controller", "gain_set", "position_mpe", "mass_mpe", "damping_mpe",
                       "stiffness_mpe", "position_final_error_pct"]
-    _write_csv(out / "table5.csv", [{k: r[k] for k in table5_columns} for r in table5])
-    _write_csv(out / "table5_vs_paper.csv", table5)
+    write_csv(out / "table5.csv", [{k: r[k] for k in table5_columns} for r in table5])
+    write_csv(out / "table5_vs_paper.csv", table5)
 
     log("[2/5] Table 4: stiffness from Eq. (40) on an IDC-tracked cubic")
     table4, t4data = run_table4(params, scenario)
-    _write_csv(out / "table4.csv", [dict(ring=r["ring"], stiffness_n_per_m=r["stiffness_n_per_m"])
+    write_csv(out / "table4.csv", [dict(ring=r["ring"], stiffness_n_per_m=r["stiffness_n_per_m"])
                                     for r in table4])
-    _write_csv(out / "table4_vs_paper.csv", [dict(r, paper_n_per_m=p) for r, p in zip(table4, PAPER_TABLE4)])
+    write_csv(out / "table4_vs_paper.csv", [dict(r, paper_n_per_m=p) for r, p in zip(table4, PAPER_TABLE4)])
 
     log("[3/5] figures 7-14")
     _plot_positions(runs, ["PIC", "NPIC set1"], "Fig. 7 analogue: x position, gain set 1", out / "fig07_position_set1.png")
@@ -268,9 +261,9 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
 
     log("[4/5] sensitivity to the unstated parameters")
     sens = run_sensitivity(params, gain_sets, scenario, log, quick=quick)
-    _write_csv(out / "sensitivity.csv", sens)
+    write_csv(out / "sensitivity.csv", sens)
     variants = run_variants(params, scenario)
-    _write_csv(out / "position_variants.csv", variants)
+    write_csv(out / "position_variants.csv", variants)
 
     log("[5/5] report")
     k_t = float(params.torso.stiffness[0, 0])
@@ -282,7 +275,7 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
                       move_duration=scenario.move_duration),
         seconds=time.time() - start,
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary)
     from .reproduction_report import write_report
 
     write_report(out_root / "REPRODUCTION.md", summary, params, gain_sets, scenario)
