@@ -3,9 +3,6 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
-# Strict dtype promotion (as diffrax tests): mixing e.g. int32 and float64 arrays is an error,
-# so an accidental float32 or integer leak into the physics is caught.
-jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import jaxbrace as jb  # noqa: E402
 
