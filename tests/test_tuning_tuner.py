@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from jaxbrace.experiments.files import CheckpointMismatch
 from tuning import losses
 from tuning import params as P
 from tuning.tuner import tune
@@ -74,6 +75,30 @@ def test_checkpoint_resume_gives_identical_gains(tmp_path):
     np.testing.assert_array_equal(resumed.state.u, full.state.u)
     assert [r["loss"] for r in resumed.history] == [r["loss"] for r in full.history]
     assert (tmp_path / "log.csv").read_text().count("\n") == 13
+
+
+def test_resume_under_another_fingerprint_is_refused(tmp_path):
+    vg = _vg()
+    u0 = np.asarray(P.to_unit(SPEC, np.array([1000.0])))
+    cfg = dict(CFG, max_iters=12)
+    ck = str(tmp_path / "ck.pkl")
+    tune(vg, SPEC, u0, cfg, checkpoint=ck, progress=False, stop_after=2, fingerprint="config A")
+    with pytest.raises(CheckpointMismatch, match="without --resume"):
+        tune(vg, SPEC, u0, cfg, checkpoint=ck, progress=False, fingerprint="config B")
+    again = tune(vg, SPEC, u0, cfg, checkpoint=ck, progress=False, fingerprint="config A")
+    assert len(again.history) == 12
+
+
+def test_corrupt_checkpoint_is_set_aside_and_the_run_starts_over(tmp_path, capsys):
+    vg = _vg()
+    u0 = np.asarray(P.to_unit(SPEC, np.array([1000.0])))
+    cfg = dict(CFG, max_iters=4)
+    ck = tmp_path / "ck.pkl"
+    tune(vg, SPEC, u0, cfg, checkpoint=str(ck), progress=False, stop_after=2)
+    ck.write_bytes(ck.read_bytes()[:40])  # truncated, as by a kill during a non-atomic write
+    res = tune(vg, SPEC, u0, cfg, checkpoint=str(ck), progress=False)
+    assert len(res.history) == 4 and (tmp_path / "ck.pkl.corrupt").exists()
+    assert "unreadable checkpoint" in capsys.readouterr().err
 
 
 def test_divergence_backs_off_instead_of_crashing():

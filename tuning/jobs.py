@@ -10,6 +10,7 @@ criteria hold at once?), report (REPORT.md from summary.json). mc, robust, paret
 criteria need the tuned gains of `tune` (criteria, mc, robust) or landscape's grids.
 """
 
+import json
 import time
 from pathlib import Path
 from typing import NamedTuple
@@ -17,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 
 import jaxbrace as jb
-from jaxbrace.experiments.files import MissingPrerequisite
+from jaxbrace.experiments.files import MissingPrerequisite, source_digest
 
 from . import baselines, landscape, monte_carlo, pareto, report, sweeps
 from . import config as C
@@ -45,6 +46,20 @@ class JobOutput(NamedTuple):
     tables: dict = {}
     arrays: dict = {}
     figures: tuple = ()
+
+
+def fingerprint(cfg: dict, base: jb.SimParams, job: str) -> str:
+    """sha256 of what a job's result depends on: the tuning config (seeds included), every
+    parameter leaf of the nominal model, the job and the code (`source_digest`)."""
+    import hashlib
+
+    import jax
+
+    h = hashlib.sha256(json.dumps(dict(cfg=cfg, job=job), sort_keys=True, default=str).encode())
+    for leaf in jax.tree.leaves(base):
+        h.update(np.ascontiguousarray(np.asarray(leaf, dtype=np.float64)).tobytes())
+    h.update(source_digest().encode())
+    return h.hexdigest()
 
 
 class Context:
@@ -131,7 +146,8 @@ def job_tune(ctx: Context, resume=False):
     ck.parent.mkdir(exist_ok=True)
     if ck.exists() and not resume:
         ck.unlink()
-    res = tune(vg, spec, np.asarray(u0), tc, log_path=ctx.out / "tune_gradient.csv", checkpoint=str(ck))
+    res = tune(vg, spec, np.asarray(u0), tc, log_path=ctx.out / "tune_gradient.csv", checkpoint=str(ck),
+               fingerprint=fingerprint(cfg, ctx.base, "tune"))
     log(f"gradient: best loss {res.best_loss:.4f} after {len(res.history)} iterations, "
          f"{res.state.elapsed_s:.1f} s")
     # CMA-ES on the same loss and the same wall time (compile excluded for both)

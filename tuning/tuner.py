@@ -12,6 +12,7 @@ to the same result (the state is the whole of what the next step depends on).
 
 import os
 import pickle
+import sys
 import time
 from typing import NamedTuple
 
@@ -20,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxbrace.experiments.files import write_csv
+from jaxbrace.experiments.files import CheckpointMismatch, write_bytes_atomic, write_csv
 from jaxbrace.experiments.progress import Progress
 
 from . import params as P
@@ -57,11 +58,33 @@ def _optimizer(cfg):
         learning_rate=float(cfg["learning_rate"]))
 
 
+def _load_checkpoint(path, fingerprint):
+    """The saved dict, or None if the file is unreadable (then it is set aside, not used)."""
+    try:
+        with open(path, "rb") as f:
+            saved = pickle.load(f)
+        saved["state"], saved["history"]  # noqa: B018 (both must be there)
+    except (EOFError, pickle.UnpicklingError, KeyError, TypeError, AttributeError, ValueError) as err:
+        aside = f"{path}.corrupt"
+        os.replace(path, aside)
+        print(f"[tuner] {path}: unreadable checkpoint ({type(err).__name__}); moved to {aside}, "
+              "starting from the beginning", file=sys.stderr)
+        return None
+    if fingerprint is not None and saved.get("fingerprint") != fingerprint:
+        raise CheckpointMismatch(
+            f"{path}: made under another config, code version or seed (fingerprint "
+            f"{saved.get('fingerprint')!s:.12} vs {fingerprint:.12}); resuming would mix two "
+            "objectives: run without --resume to start over")
+    return saved
+
+
 def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progress=True,
-         stop_after=None) -> TuneResult:
+         stop_after=None, fingerprint=None) -> TuneResult:
     """Minimise with `vg(u) -> ((loss, aux), grad)` from u0.
 
     cfg: the [tuner] section. checkpoint: path of the pickle to resume from / write to.
+    fingerprint: a string naming what the objective is (config, code version, seed);
+    a checkpoint with another one is refused (CheckpointMismatch).
     stop_after: stop (as if killed) after this many iterations of this call (tests).
     """
     opt = _optimizer(cfg)
@@ -69,9 +92,8 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
     max_iters = int(cfg["max_iters"])
     u0 = np.clip(np.asarray(u0, float), 0.0, 1.0)
     history = []
-    if checkpoint and os.path.exists(checkpoint):
-        with open(checkpoint, "rb") as f:
-            saved = pickle.load(f)
+    saved = _load_checkpoint(checkpoint, fingerprint) if checkpoint and os.path.exists(checkpoint) else None
+    if saved is not None:
         state, history = saved["state"], saved["history"]
     else:
         state = TunerState(u0, opt.init(jnp.asarray(u0)), 0, np.inf, u0, 0, 1.0, 0, 0.0, False)
@@ -122,10 +144,8 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         if log_path:
             write_csv(log_path, history, float_format=None)
         if checkpoint:
-            tmp = checkpoint + ".tmp"
-            with open(tmp, "wb") as f:
-                pickle.dump(dict(state=jax.device_get(state), history=history), f)
-            os.replace(tmp, checkpoint)
+            write_bytes_atomic(checkpoint, pickle.dumps(
+                dict(state=jax.device_get(state), history=history, fingerprint=fingerprint)))
         if bar is not None:
             bar.update(note=f"loss {loss:.6g}")
         calls += 1

@@ -135,11 +135,11 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import jaxbrace as jb
 
-    from .files import MissingPrerequisite
+    from .files import JobError
 
     try:
         return run(args)
-    except (jb.ConfigError, MissingPrerequisite) as err:  # a bad input: one line, no traceback
+    except (jb.ConfigError, JobError) as err:  # a bad input: one line, no traceback
         print(f"jaxbrace {args.command}: {err}", file=sys.stderr)
         return 2
 

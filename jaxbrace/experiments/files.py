@@ -14,8 +14,33 @@ from pathlib import Path
 import numpy as np
 
 
-class MissingPrerequisite(RuntimeError):
+class JobError(RuntimeError):
+    """A job cannot go on for a reason the user can act on; the message is one line."""
+
+
+class MissingPrerequisite(JobError):
     """A job needs the output of another job; the message names the command to run first."""
+
+
+class CheckpointMismatch(JobError):
+    """A checkpoint was made under another config, code version or seed."""
+
+
+def source_digest() -> str:
+    """sha256 of the Python sources of the installed `jaxbrace` and `tuning` packages: the
+    code version a checkpoint is tied to (it changes with any edit, in a wheel too)."""
+    import hashlib
+
+    import jaxbrace
+    import tuning
+
+    h = hashlib.sha256()
+    for package in (jaxbrace, tuning):
+        root = Path(package.__file__).parent
+        for path in sorted(root.rglob("*.py")):
+            h.update(str(path.relative_to(root)).encode())
+            h.update(path.read_bytes())
+    return h.hexdigest()
 
 
 def write_bytes_atomic(path, data: bytes):
