@@ -103,6 +103,9 @@ SCHEMA = {
     "pareto": {"weights": _numbers(0.0, 1.0, default=[0.02, 0.1, 0.5, 0.9, 0.98]),
                "max_iters": _number(1, 10**5, integer=True, default=12)},
     "sweep": {"n": _number(2, 1000, integer=True, default=20)},
+    "landscape": {"tied_n": _number(2, 1001, integer=True, default=41),
+                  "pairs_n": _number(2, 101, integer=True, default=13),
+                  "kd_n": _number(2, 1001, integer=True, default=16)},
 }
 _RANGE_LEAVES = ("k1", "k2", "k3", "desired_stiffness", "desired_damping", "desired_mass",
                  "idc_kp", "idc_kd", "rls.forgetting")

@@ -30,7 +30,8 @@ JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "rep
 # What --quick changes (a smoke run of every job in a few minutes; numbers not for reports).
 QUICK = dict(tuner=dict(max_iters=3), cma=dict(time_factor=1.0, popsize=8),
              monte_carlo=dict(n_patients=40), robust=dict(n_train=4, n_heldout=8, max_iters=2),
-             pareto=dict(max_iters=2), sweep=dict(n=4))
+             pareto=dict(max_iters=2, weights=[0.5]), sweep=dict(n=4),
+             landscape=dict(tied_n=5, pairs_n=3, kd_n=4))
 
 
 def log(msg):
@@ -298,12 +299,14 @@ def job_sweep(ctx: Context):
 def job_landscape(ctx: Context):
     ev = ctx.evaluator("npic")
     base = ctx.base
-    ks = np.round(np.concatenate([np.linspace(-2.0, 2.0, 41), [5.0, 20.0, 100.0, 400.0]]), 6)
+    lc = ctx.cfg["landscape"]
+    n_tied = int(lc["tied_n"])
+    ks = np.round(np.concatenate([np.linspace(-2.0, 2.0, n_tied), [5.0, 20.0, 100.0, 400.0]]), 6)
     t = time.perf_counter()
     tied = landscape.tied(ev, base, ks)
-    vals = np.linspace(-1.5, 1.5, 13)
+    vals = np.linspace(-1.5, 1.5, int(lc["pairs_n"]))
     pr = landscape.pairs(ev, base, vals)
-    kds = np.geomspace(500.0, 1e5, 16)
+    kds = np.geomspace(500.0, 1e5, int(lc["kd_n"]))
     kd = {"PIC": landscape.desired_stiffness(ctx.evaluator("pic"), base, kds),
           "NPIC set 1": landscape.desired_stiffness(ev, base, kds, ctx.controllers()["NPIC set 1"][1])}
     log(f"landscape in {time.perf_counter() - t:.1f} s")
@@ -327,7 +330,7 @@ def job_landscape(ctx: Context):
             d["position_mpe"].mean(-1), d["peak_force"].max(-1), d["peak_pressure_kpa"].max(-1))]
     summary = dict(
         tied_stable_interval=[lo, hi],
-        tied_grid=[float(ks[0]), float(ks[40]), 41], tied_extra=ks[41:].tolist(),
+        tied_grid=[float(ks[0]), float(ks[n_tied - 1]), n_tied], tied_extra=ks[n_tied:].tolist(),
         tied_status={str(k): jb.STATUS_NAMES[int(s)] for k, s in zip(ks, tied["status"])},
         tied_final_error_pct_over_stable=[float(np.min(fin[ok])), float(np.max(fin[ok]))],
         tied_position_mpe_over_stable=[float(np.min(mpe[ok])), float(np.max(mpe[ok]))],
