@@ -50,6 +50,9 @@ def config_paths(config_dir=None) -> dict:
         out[path.stem] = path
     return out
 
+MM = 1e-3  # the unit of every config key ending in _mm
+# Legs outside this range are not a brace's (usually a units mistake).
+MIN_LEG_LENGTH, MAX_LEG_LENGTH = 0.01, 2.0  # m
 # Platform Jacobians (dimensionless, see platform_condition_numbers) worse than this
 # are rejected as (near-)singular geometry. The paper's repaired geometry gives ~20-60.
 MAX_PLATFORM_CONDITION = 1e4
@@ -151,10 +154,8 @@ def load_brace_arrays(path=None):
     _check_sections(path, data, ["geometry", "rings", "limbs", "actuators", "environment"])
 
     geo = _Reader(path, data, "geometry")
-    if geo.string("units", ["mm", "m"]) == "mm":
-        scale = 1e-3
-    else:
-        scale = 1.0
+    # `units` is the unit of the joint coordinates a1..b3 only; keys ending in _mm are mm.
+    scale = 1e-3 if geo.string("units", ["mm", "m"]) == "mm" else 1.0
     geo.string("ring_frame", ["centroid"], default="centroid")
     points = {k: geo.array(k, (3, 6)).T * scale for k in ["a1", "b1", "a2", "b2", "a3", "b3"]}
     geo.done()
@@ -176,10 +177,11 @@ def load_brace_arrays(path=None):
 
     lengths = np.linalg.norm(upper_world - lower_world, axis=-1).reshape(18)
     for i, length in enumerate(lengths):
-        if not length > 1e-3:
+        if not MIN_LEG_LENGTH <= length <= MAX_LEG_LENGTH:
             sgp, leg = divmod(i, 6)
-            geo.fail(f"a{sgp + 1}/b{sgp + 1}", f"leg {leg + 1} has length {length * 1e3:.3g} mm "
-                                              "(expected > 1 mm)")
+            geo.fail(f"a{sgp + 1}/b{sgp + 1}",
+                     f"leg {leg + 1} has length {length * 1e3:.4g} mm (a brace leg is "
+                     f"{MIN_LEG_LENGTH * 1e3:g} mm to {MAX_LEG_LENGTH * 1e3:g} mm; check `units`)")
 
     rings = _Reader(path, data, "rings")
     ring_mass = rings.array("mass_kg", (3,), positive=True)
@@ -189,9 +191,9 @@ def load_brace_arrays(path=None):
 
     limbs = _Reader(path, data, "limbs")
     cyl_mass = limbs.array("cylinder_mass_kg", (3, 6), positive=True).reshape(18)
-    cyl_com = limbs.array("cylinder_com_mm", (3, 6), positive=True).reshape(18) * scale
+    cyl_com = limbs.array("cylinder_com_mm", (3, 6), positive=True).reshape(18) * MM
     pis_mass = limbs.array("piston_mass_kg", (3, 6), positive=True).reshape(18)
-    pis_com = limbs.array("piston_com_mm", (3, 6), positive=True).reshape(18) * scale
+    pis_com = limbs.array("piston_com_mm", (3, 6), positive=True).reshape(18) * MM
     cyl_diag = limbs.array("cylinder_inertia_diag_kg_m2", (3,), positive=True)
     pis_diag = limbs.array("piston_inertia_diag_kg_m2", (3,), positive=True)
     _check_inertia(limbs, "cylinder_inertia_diag_kg_m2", cyl_diag)
@@ -203,7 +205,7 @@ def load_brace_arrays(path=None):
     limbs.done()
 
     act = _Reader(path, data, "actuators")
-    stroke = act.number("stroke_mm", positive=True) * scale
+    stroke = act.number("stroke_mm", positive=True) * MM
     max_force = act.number("max_force_n", positive=True)
     act.done()
     if stroke >= lengths.min():

@@ -2,6 +2,7 @@
 
 import re
 
+import numpy as np
 import pytest
 
 import jaxbrace as jb
@@ -136,3 +137,32 @@ def test_default_configs_load():
     assert float(torso.stiffness[0, 0]) == 2758.34
     _, _, scenario = jb.load_scenario_dict()
     assert scenario["n_steps"] == 4000
+
+
+def _geometry_in_metres(text):
+    """The brace file with its joint coordinates (the [geometry] arrays) in metres."""
+    head, rest = text.split("[geometry]", 1)
+    geometry, tail = rest.split("\n[", 1)
+    lines = []
+    for line in geometry.split("\n"):
+        code, hash_, comment = line.partition("#")
+        code = re.sub(r"(?<![\w.])-?\d+\.?\d*(?:e-?\d+)?", lambda m: repr(float(m.group()) * 1e-3), code)
+        lines.append(code + hash_ + comment)
+    geometry = "\n".join(lines).replace('units = "mm"', 'units = "m"')
+    return head + "[geometry]" + geometry + "\n[" + tail
+
+
+def test_units_m_scales_the_coordinates_only(tmp_path):
+    """`units` is the unit of the joint coordinates; *_mm keys stay mm (an all-SI file loads)."""
+    path = tmp_path / "brace.toml"
+    path.write_text(_geometry_in_metres(BRACE_TEXT))
+    si, default = jb.load_config(path), jb.load_config()
+    for a, b in zip(si, default):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-15)
+
+
+def test_mm_coordinates_declared_as_metres_are_rejected(tmp_path):
+    path = tmp_path / "brace.toml"
+    path.write_text(_sub(BRACE_TEXT, 'units = "mm"', 'units = "m"'))
+    with pytest.raises(jb.ConfigError, match=r"\[geometry\].a1/b1: leg 1 .*check `units`"):
+        jb.load_config(path)
