@@ -42,7 +42,7 @@ def main():
     n_devices = jb.use_cpu_devices(args.devices)
     cfg = C.load()
     base = jb.load_params()
-    _, sets, _ = jb.load_controller()
+    sets = jb.load_controller().gain_sets
     sc = jb.load_scenario(controller="npic")
     sc = sc._replace(integrator=args.integrator, n_steps=args.steps or sc.n_steps)
     ctrl = P.with_gain_set(base.controller, sets["set1"])

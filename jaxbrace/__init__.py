@@ -67,7 +67,11 @@ from ._control import with_npic_gains as with_npic_gains
 from ._eom import DynamicsTerms as DynamicsTerms
 from ._eom import dynamics_terms as dynamics_terms
 from ._eom import forward_dynamics_from_terms as forward_dynamics_from_terms
+from ._loading import ControllerConfig as ControllerConfig
+from ._loading import ControllerOptions as ControllerOptions
+from ._loading import Setup as Setup
 from ._loading import load_controller as load_controller
+from ._loading import load_setup as load_setup
 from ._loading import load_params as load_params
 from ._loading import load_scenario as load_scenario
 from ._metrics import CONTACT_AREA_M2 as CONTACT_AREA_M2
@@ -81,7 +85,10 @@ from ._simulate import STATUS_DIVERGED as STATUS_DIVERGED
 from ._simulate import STATUS_LIMIT as STATUS_LIMIT
 from ._simulate import STATUS_NAMES as STATUS_NAMES
 from ._simulate import STATUS_OK as STATUS_OK
+from ._simulate import PAPER_DISPLACEMENT as PAPER_DISPLACEMENT
+from ._simulate import Reference as Reference
 from ._simulate import Scenario as Scenario
+from ._simulate import make_reference as make_reference
 from ._simulate import SimParams as SimParams
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate

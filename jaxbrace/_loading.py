@@ -1,6 +1,7 @@
 """Building the model pytrees from validated configs."""
 
 from functools import partial
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -8,6 +9,7 @@ import numpy as np
 from ._config import (
     MAX_PLATFORM_CONDITION,
     ConfigError,
+    config_paths,
     load_brace_arrays,
     load_controller_dict,
     load_scenario_dict,
@@ -15,7 +17,7 @@ from ._config import (
 )
 from ._control import ControllerParams
 from ._rls import RLSParams
-from ._simulate import Scenario, SimParams
+from ._simulate import Reference, Scenario, SimParams, make_reference
 from ._kinematics import platform_condition_numbers
 from ._types import Brace, Torso
 
@@ -54,13 +56,30 @@ def _filter_alpha(cutoff_hz, dt):
     return dt / (dt + tau)
 
 
-def load_controller(path=None, dt=1e-3):
-    """Controller parameters from a TOML config; `None` is `configs/controller.toml`.
+class ControllerOptions(NamedTuple):
+    """The controller config's options that are not gains."""
 
-    Returns (ControllerParams, gain_sets dict name -> (3,) array, options dict with
-    `acceleration_source` and `seed`). dt (s) sets the measurement filter coefficient.
-    """
-    cfg = load_controller_dict(path)
+    acceleration_source: str  # e'' in the regressor, "model" or "difference" (static: Scenario)
+    seed: int  # seed of the measurement noise (becomes SimParams.seed, an array leaf)
+
+
+class ControllerConfig(NamedTuple):
+    """Everything `configs/controller.toml` holds, read once."""
+
+    params: ControllerParams  # gains, desired impedance, RLS, measurement (array leaves)
+    gain_sets: dict  # name -> (3,) K1 = K2 = K3 per ring (the paper's sets)
+    options: ControllerOptions
+
+
+class Setup(NamedTuple):
+    """The four configs of a run, each read once (`load_setup`)."""
+
+    params: SimParams  # data: brace, torso, controller, reference, seed
+    scenario: Scenario  # structure (static)
+    controller: ControllerConfig  # the gain sets and options beside params.controller
+
+
+def _controller_config(cfg, dt) -> ControllerConfig:
     p = cfg["params"]
     f64 = partial(jnp.asarray, dtype=jnp.float64)
     params = ControllerParams(
@@ -79,28 +98,55 @@ def load_controller(path=None, dt=1e-3):
         force_noise_std=f64(p["noise_std"]),
         force_filter_alpha=f64(_filter_alpha(p["filter_cutoff_hz"], dt)),
     )
-    options = dict(acceleration_source=cfg["acceleration_source"], seed=cfg["seed"])
-    return params, {k: f64(v) for k, v in cfg["gain_sets"].items()}, options
+    options = ControllerOptions(acceleration_source=cfg["acceleration_source"], seed=cfg["seed"])
+    return ControllerConfig(params, {k: f64(v) for k, v in cfg["gain_sets"].items()}, options)
 
 
-def load_scenario(path=None, controller="npic", controller_path=None, record_full=False):
-    """A static Scenario from `configs/scenario.toml` (and the controller config's options)."""
+def load_controller(path=None, dt=1e-3) -> ControllerConfig:
+    """Controller config from TOML (`None` is `configs/controller.toml`), the file read once.
+
+    Returns ControllerConfig(params, gain_sets, options). dt (s) sets the measurement
+    filter coefficient.
+    """
+    return _controller_config(load_controller_dict(path), dt)
+
+
+def _reference(sc) -> Reference:
+    return make_reference(sc["displacement"], sc["move_duration"])
+
+
+def _scenario(sc, controller, options: ControllerOptions, record_full) -> Scenario:
+    return Scenario(controller=controller, n_steps=sc["n_steps"], dt=sc["dt"],
+                    integrator=sc["integrator"], acceleration_source=options.acceleration_source,
+                    record_full=record_full)
+
+
+def load_scenario(path=None, controller="npic", controller_config: ControllerConfig | None = None,
+                  record_full=False) -> Scenario:
+    """The static Scenario from `configs/scenario.toml`; the e'' source from controller_config
+    (`None`: the packaged controller config). The move is data: `load_params(...).reference`."""
     _, _, sc = load_scenario_dict(path)
-    options = load_controller_dict(controller_path)
-    return Scenario(
-        controller=controller,
-        n_steps=sc["n_steps"],
-        dt=sc["dt"],
-        integrator=sc["integrator"],
-        displacement=tuple(float(x) for x in sc["displacement"]),
-        move_duration=sc["move_duration"],
-        acceleration_source=options["acceleration_source"],
-        seed=options["seed"],
-        record_full=record_full,
-    )
+    cc = load_controller(None, sc["dt"]) if controller_config is None else controller_config
+    return _scenario(sc, controller, cc.options, record_full)
 
 
-def load_params(brace_path=None, torso_path=None, controller_path=None, dt=1e-3):
-    """SimParams (brace, torso, controller) from the three configs; None = the defaults."""
-    controller, _, _ = load_controller(controller_path, dt)
-    return SimParams(load_config(brace_path), load_torso(torso_path), controller)
+def _sim_params(brace, torso, cc: ControllerConfig, sc) -> SimParams:
+    return SimParams(brace, torso, cc.params, _reference(sc), jnp.asarray(cc.options.seed, dtype=jnp.uint32))
+
+
+def load_params(brace_path=None, torso_path=None, controller_path=None, scenario_path=None) -> SimParams:
+    """SimParams (brace, torso, controller, reference, seed) from the four configs, each read
+    once; None = the packaged default. dt for the filter coefficient is the scenario's."""
+    _, _, sc = load_scenario_dict(scenario_path)
+    cc = load_controller(controller_path, sc["dt"])
+    return _sim_params(load_config(brace_path), load_torso(torso_path), cc, sc)
+
+
+def load_setup(config_dir=None, controller="npic", record_full=False) -> Setup:
+    """Setup(params, scenario, controller config) from a `--config` folder (`jb.config_paths`;
+    None = the packaged configs), each of brace, torso, controller, scenario read once."""
+    paths = config_paths(config_dir)
+    _, _, sc = load_scenario_dict(paths["scenario"])
+    cc = load_controller(paths["controller"], sc["dt"])
+    params = _sim_params(load_config(paths["brace"]), load_torso(paths["torso"]), cc, sc)
+    return Setup(params, _scenario(sc, controller, cc.options, record_full), cc)

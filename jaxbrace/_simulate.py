@@ -3,9 +3,10 @@
 `simulate(params, scenario)` is one jit-compiled `lax.scan` over time; the controller
 itself is `controller_init` / `controller_step` (also as `make_policy` for an external
 plant such as the MuJoCo twin). Every gain,
-impedance, torso and brace parameter lives in `params` as an array leaf, so the same
-function can be `jax.grad`-ed and `jax.vmap`-ed; `scenario` holds the structure
-(controller kind, horizon, dt, integrator, trajectory) and is static.
+impedance, torso and brace parameter, the move (`params.reference`) and the noise seed
+live in `params` as array leaves, so the same compiled function serves any of them and
+can be `jax.grad`-ed and `jax.vmap`-ed; `scenario` holds only the structure (controller
+kind, horizon, dt, integrator, flags) and is static.
 
 Order of one control period k (zero-order hold of the actuator forces over dt):
  1. measure the torso wrench at (q, qd); its inertial part M_T qdd uses the mean
@@ -62,25 +63,43 @@ _MAX_ROTATION = 1.0  # rad
 ACCELERATION_SOURCES = ("model", "difference")
 
 
+class Reference(NamedTuple):
+    """The commanded move, as array leaves (a new move does not recompile)."""
+
+    displacement: jnp.ndarray  # (18,) final desired pose of the rest-to-rest cubic (m, rad)
+    move_duration: jnp.ndarray  # () duration of the cubic (s); held afterwards
+    initial_offset: jnp.ndarray  # (18,) the run starts at rest at q = offset (m, rad)
+
+
+PAPER_DISPLACEMENT = (-0.012, 0.0, 0.0, 0.0, 0.0, 0.0) * 3  # every ring -12 mm in x
+
+
+def make_reference(displacement=PAPER_DISPLACEMENT, move_duration=2.0, initial_offset=None) -> Reference:
+    """A Reference from numbers: displacement (18,), move_duration (s), initial_offset (18,) or None (home)."""
+    f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
+    offset = jnp.zeros(18) if initial_offset is None else f64(initial_offset)
+    return Reference(f64(displacement), f64(move_duration), offset)
+
+
 class SimParams(NamedTuple):
+    """Everything a run depends on that is data (array leaves only)."""
+
     brace: Brace
     torso: Torso
     controller: ControllerParams
+    reference: Reference
+    seed: jnp.ndarray  # () uint32, seed of the measurement noise (folded with the period k)
 
 
 class Scenario(NamedTuple):
-    """Static structure of a run (hashable: tuples and Python scalars)."""
+    """Static structure of a run (hashable: Python scalars and strings only)."""
 
     controller: str = "npic"  # one of CONTROLLERS
     n_steps: int = 4000
     dt: float = 1e-3
     integrator: str = "semi_implicit_euler"
-    displacement: tuple = tuple([-0.012, 0, 0, 0, 0, 0] * 3)  # (18,) final desired pose
-    move_duration: float = 2.0
     acceleration_source: str = "model"
-    seed: int = 0
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
-    initial_offset: tuple = (0.0,) * 18  # (18,) start at q = offset (at rest) instead of home
     remat: bool = False  # jax.checkpoint each period: reverse-mode memory of one carry per step
 
 
@@ -132,16 +151,22 @@ def _check_scenario(scenario: Scenario):
     if scenario.acceleration_source not in ACCELERATION_SOURCES:
         raise ValueError(f"scenario.acceleration_source: {scenario.acceleration_source!r} "
                          f"is not one of {ACCELERATION_SOURCES}")
-    if len(scenario.displacement) != 18 or len(scenario.initial_offset) != 18:
-        raise ValueError("scenario.displacement and scenario.initial_offset: expected 18 values")
-    if not (scenario.n_steps > 0 and scenario.dt > 0 and scenario.move_duration > 0):
-        raise ValueError("scenario: n_steps, dt and move_duration must be positive")
+    if not (scenario.n_steps > 0 and scenario.dt > 0):
+        raise ValueError("scenario: n_steps and dt must be positive")
+
+
+def _check_reference(reference: Reference):
+    """Shapes only (values are traced): displacement and initial_offset (18,), move_duration ()."""
+    shapes = tuple(jnp.shape(x) for x in reference)
+    if shapes != ((18,), (), (18,)):
+        raise ValueError(f"params.reference: expected shapes displacement (18,), move_duration (), "
+                         f"initial_offset (18,); got {shapes}")
 
 
 def controller_init(params: SimParams, scenario: Scenario) -> ControllerState:
     """Controller state at t = 0, the brace at rest at its start pose."""
     zeros18 = jnp.zeros(18)
-    q0 = jnp.asarray(scenario.initial_offset, dtype=jnp.float64)
+    q0 = params.reference.initial_offset
     return ControllerState(
         qd_prev=zeros18,
         e_dot_prev=jnp.zeros(3),
@@ -159,11 +184,11 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
     algebraic loop through the torso mass). This is all the controller knows of the
     plant, so the same function drives our model or the MuJoCo twin.
     """
-    brace, torso, ctrl = params
+    brace, torso, ctrl, ref, seed = params
     x_idx = jnp.asarray(X_INDICES)
     dt = scenario.dt
     t = k * dt
-    q_d, qd_d, qdd_d = cubic_trajectory(jnp.asarray(scenario.displacement), scenario.move_duration, t)
+    q_d, qd_d, qdd_d = cubic_trajectory(ref.displacement, ref.move_duration, t)
     qdd_prev = (qd - cstate.qd_prev) / dt
 
     # 1. measured wrench. Noise on the x forces only, the impedance loop's input (noise of
@@ -171,7 +196,7 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
     # rotational gains, makes the rotations random-walk away).
     wrench = torso_wrench(torso, q, qd, qdd_prev)
     noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * jax.random.normal(
-        jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (3,)))
+        jax.random.fold_in(jax.random.PRNGKey(seed), k), (3,)))
     filtered = cstate.force_filtered + ctrl.force_filter_alpha * (wrench + noise - cstate.force_filtered)
     force = filtered[x_idx]
 
@@ -194,7 +219,7 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
         if scenario.controller == "pic":
             force_in = force
         elif scenario.controller == "pic_force":
-            shape = jnp.clip(t / scenario.move_duration, 0.0, 1.0)
+            shape = jnp.clip(t / ref.move_duration, 0.0, 1.0)
             force_in = force - ctrl.force_reference * (3 * shape**2 - 2 * shape**3)
         else:  # npic
             force_in = npic_desired_force(ctrl, rls.theta, e, e_dot, e_ddot, force)
@@ -219,6 +244,7 @@ def make_policy(params: SimParams, scenario: Scenario):
     policy(q, qd, t, state) -> (tau (18,), state), jit-compiled; t (s) is a multiple of dt.
     """
     _check_scenario(scenario)
+    _check_reference(params.reference)
 
     @jax.jit
     def policy(q, qd, t, cstate):
@@ -230,7 +256,7 @@ def make_policy(params: SimParams, scenario: Scenario):
 
 
 def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
-    brace, torso, _ = params
+    brace, torso = params.brace, params.torso
     dt = scenario.dt
     q, qd = carry.mech
     info, cstate = controller_step(params, scenario, carry.controller, q, qd, k)
@@ -276,7 +302,7 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
 
 
 def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
-    q0 = jnp.asarray(scenario.initial_offset, dtype=jnp.float64)
+    q0 = params.reference.initial_offset
     return LoopState(State(q0, jnp.zeros(18)), controller_init(params, scenario), jnp.asarray(STATUS_OK))
 
 
@@ -284,6 +310,7 @@ def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
 def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
     _check_scenario(scenario)
+    _check_reference(params.reference)
 
     def body(carry, k):
         return _period(params, scenario, carry, k)
@@ -302,5 +329,5 @@ def simulate(params: SimParams, scenario: Scenario):
     from ._metrics import compute_metrics
 
     traj = simulate_trajectory(params, scenario)
-    disp_x = jnp.asarray(scenario.displacement)[jnp.asarray(X_INDICES)]
+    disp_x = params.reference.displacement[jnp.asarray(X_INDICES)]
     return traj, compute_metrics(traj, params.controller, disp_x)

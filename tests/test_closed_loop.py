@@ -8,12 +8,13 @@ import pytest
 import jaxbrace as jb
 
 # One short scenario for every test here: compiled once per controller kind.
-BASE = jb.Scenario(n_steps=2000, dt=1e-3, integrator="semi_implicit_euler", move_duration=0.5)
+BASE = jb.Scenario(n_steps=2000, dt=1e-3, integrator="semi_implicit_euler")
 
 
 @pytest.fixture(scope="module")
 def params():
-    return jb.load_params()
+    p = jb.load_params()
+    return p._replace(reference=p.reference._replace(move_duration=jnp.asarray(0.5)))
 
 
 def _with_gains(params, k):
@@ -57,9 +58,9 @@ def test_idc_error_follows_the_dynamics_its_gains_imply(params):
     """e'' + K_d e' + K_p e = 0 from a 2 mm offset of ring B in x (K_p = 1000, K_d = 10)."""
     offset = np.zeros(18)
     offset[0] = 0.002
-    scenario = BASE._replace(controller="idc", displacement=(0.0,) * 18,
-                             initial_offset=tuple(offset), n_steps=1000)
-    traj, m = jb.simulate(params, scenario)
+    scenario = BASE._replace(controller="idc", n_steps=1000)
+    reference = jb.make_reference(jnp.zeros(18), 0.5, offset)
+    traj, m = jb.simulate(params._replace(reference=reference), scenario)
     t = np.asarray(traj.t)
     kp, kd = 1000.0, 10.0
     sigma, wd = kd / 2, np.sqrt(kp - kd**2 / 4)

@@ -66,7 +66,7 @@ def test_batch_with_a_diverging_patient_keeps_statistics_finite(setup):
     # the chunk ran split over the session's two CPU devices (conftest.py) and gives the
     # numbers of one unsharded rollout
     assert len(jax.devices()) == 2 and jb.batch_sharding(ev.chunk) is not None
-    one = jb.SimParams(base.brace, jax.tree.map(lambda a: a[0], torsos), base.controller)
+    one = base._replace(torso=jax.tree.map(lambda a: a[0], torsos))
     traj = jb.simulate_trajectory(one, sc)
     ref = losses.total(losses.loss_terms(traj, one, sc, cfg["limits"]["pressure_kpa"]), cfg["loss"])
     np.testing.assert_allclose(loss[0], float(ref), rtol=1e-10)

@@ -14,11 +14,11 @@ def test_npic_closed_loop_on_mujoco_matches_our_plant(gains):
     # Massless legs and no torso mass: the two plants are then the same equations.
     brace = twin.massless_limbs(jb.load_config())
     torso = jb.load_torso()._replace(mass=jnp.zeros((3, 6)))
-    controller, gain_sets, _ = jb.load_controller()
-    k = gain_sets[gains]
-    params = jb.SimParams(brace, torso, controller._replace(k1=k, k2=k, k3=k))
-    scenario = jb.Scenario(controller="npic", n_steps=1000, dt=1e-3, integrator="rk4",
-                           move_duration=0.5, record_full=True)
+    cc = jb.load_controller()
+    k = cc.gain_sets[gains]
+    params = jb.SimParams(brace, torso, jb.with_npic_gains(cc.params, k),
+                          jb.make_reference(move_duration=0.5), jnp.asarray(0, dtype=jnp.uint32))
+    scenario = jb.Scenario(controller="npic", n_steps=1000, dt=1e-3, integrator="rk4", record_full=True)
     traj, metrics = jb.simulate(params, scenario)
     assert int(metrics.status) == jb.STATUS_OK
     init, policy = jb.make_policy(params, scenario)

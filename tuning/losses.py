@@ -35,7 +35,7 @@ def loss_terms(traj: jb.Trajectory, params: jb.SimParams, scenario: jb.Scenario,
                pressure_kpa: float) -> dict:
     """Dict of scalar loss terms (see module doc) of one rollout."""
     ctrl, brace = params.controller, params.brace
-    disp_x = jnp.abs(jnp.asarray(scenario.displacement)[jnp.asarray(jb.X_INDICES)])
+    disp_x = jnp.abs(params.reference.displacement[jnp.asarray(jb.X_INDICES)])
     pos_err = traj.x_desired - traj.x  # (n, 3)
     desired = jnp.stack([ctrl.desired_mass, ctrl.desired_damping, ctrl.desired_stiffness], -1)
     imp = jnp.abs((desired - traj.theta_hat) / desired) * 100  # (n, 3, 3)

@@ -46,7 +46,7 @@ def patient_params(base: jb.SimParams, torsos: jb.Torso, ctrl: jb.ControllerPara
     """SimParams with a leading patient axis: the same brace and controller for everyone."""
     n = torsos.stiffness.shape[0]
     ctrl = base.controller if ctrl is None else ctrl
-    return jb.SimParams(broadcast(base.brace, n), torsos, broadcast(ctrl, n))
+    return broadcast(base, n)._replace(torso=torsos, controller=broadcast(ctrl, n))
 
 
 def statistics(values: np.ndarray, ok: np.ndarray) -> dict:

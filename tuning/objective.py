@@ -23,7 +23,7 @@ from .rollout import rollout
 
 def _one(params, scenario, pressure_kpa, remat=True):
     traj = rollout(params, scenario, remat=remat)
-    disp_x = jnp.asarray(scenario.displacement)[jnp.asarray(jb.X_INDICES)]
+    disp_x = params.reference.displacement[jnp.asarray(jb.X_INDICES)]
     return (losses.loss_terms(traj, params, scenario, pressure_kpa),
             jb.compute_metrics(traj, params.controller, disp_x))
 
@@ -43,7 +43,7 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
-        terms, _ = _one(jb.SimParams(base.brace, torso, ctrl), scenario, p_max, remat)
+        terms, _ = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat)
         return losses.total(terms, weights), terms
 
     def f(u, patient_weights=None):

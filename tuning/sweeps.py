@@ -23,8 +23,8 @@ def sweep(evaluator, base: jb.SimParams, stiffness, damping, ctrl=None) -> dict:
     """Grids (n_stiffness, n_damping) of ring-mean metrics and status for one controller."""
     torsos = torso_grid(base.torso, np.asarray(stiffness), np.asarray(damping))
     n = torsos.stiffness.shape[0]
-    batch = jb.SimParams(broadcast(base.brace, n), torsos,
-                         broadcast(base.controller if ctrl is None else ctrl, n))
+    batch = broadcast(base, n)._replace(
+        torso=torsos, controller=broadcast(base.controller if ctrl is None else ctrl, n))
     loss, terms, m = evaluator(batch)
     shape = (len(stiffness), len(damping))
     imp = (np.asarray(m.mass_mpe) + np.asarray(m.damping_mpe) + np.asarray(m.stiffness_mpe)) / 3

@@ -14,8 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxbrace import STATUS_NAMES, X_INDICES, config_paths, dynamics_terms, load_controller, load_params
-from jaxbrace import load_scenario
+from jaxbrace import STATUS_NAMES, X_INDICES, dynamics_terms, load_setup
 from jaxbrace import simulate, with_npic_gains
 
 from .paper import IN_VIVO_STIFFNESS as IN_VIVO
@@ -94,7 +93,8 @@ def run_sensitivity(params, gain_sets, scenario, log, quick=False):
         torso = params.torso._replace(mass=params.torso.mass.at[:, :3].set(m))
         variants.append(("torso mass M_T", f"{m:g} kg", params._replace(torso=torso), scenario))
     for d in (1.0, 3.0):
-        variants.append(("move duration", f"{d:g} s", params, scenario._replace(move_duration=d)))
+        ref = params.reference._replace(move_duration=jnp.asarray(d))
+        variants.append(("move duration", f"{d:g} s", params._replace(reference=ref), scenario))
     variants.append(("e'' source", "difference", params, scenario._replace(acceleration_source="difference")))
     if quick:
         variants = variants[:1]
@@ -220,10 +220,8 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
     out_root = Path(out_root)
     out = out_root / "reproduction"
     out.mkdir(parents=True, exist_ok=True)
-    paths = config_paths(config_dir)
-    scenario = load_scenario(paths["scenario"], controller="npic", controller_path=paths["controller"])
-    params = load_params(paths["brace"], paths["torso"], paths["controller"], dt=scenario.dt)
-    _, gain_sets, _ = load_controller(paths["controller"], dt=scenario.dt)
+    params, scenario, controller_config = load_setup(config_dir, controller="npic")
+    gain_sets = controller_config.gain_sets
 
     log(f"[1/5] Table 5 runs: PIC, NPIC set 1, NPIC set 2 ({scenario.n_steps} steps, {scenario.integrator})")
     runs = run_table5(params, gain_sets, scenario)
@@ -279,7 +277,7 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
         steady_state_bound_pct=100 * k_t / (k_t + k_d),
         table5=table5, table4=table4, sensitivity=sens, variants=variants,
         scenario=dict(n_steps=scenario.n_steps, dt=scenario.dt, integrator=scenario.integrator,
-                      move_duration=scenario.move_duration),
+                      move_duration=float(params.reference.move_duration)),
         seconds=time.time() - start,
     )
     (out / "summary.json").write_text(json.dumps(summary, indent=1))

@@ -99,7 +99,7 @@ def write_report(path, summary, params, gain_sets, scenario):
         "`table4_vs_paper.csv`, `sensitivity.csv`, `position_variants.csv`, `summary.json`, figures).",
         "",
         "Scenario: every moving ring follows a rest-to-rest cubic to -12 mm in x of {A} over "
-        f"{scenario.move_duration:g} s, every other DOF is held at 0 by the IDC; {scenario.n_steps} control "
+        f"{float(params.reference.move_duration):g} s, every other DOF is held at 0 by the IDC; {scenario.n_steps} control "
         f"periods of {scenario.dt:g} s ({scenario.n_steps * scenario.dt:g} s), plant integrated with "
         f"{scenario.integrator.replace('_', ' ')} (RK4 gives the same numbers, see the sensitivity table). "
         "Torso: K_x = 2758.34 N/m and C_x = 100 N s/m at every level (paper); the full 18-DOF brace with "
@@ -161,7 +161,7 @@ def write_report(path, summary, params, gain_sets, scenario):
         "## Unstated parameters and the values chosen",
         "",
         _table(["parameter", "value here", "where"], [
-            ["move duration of the cubic", f"{scenario.move_duration:g} s", "configs/scenario.toml"],
+            ["move duration of the cubic", f"{float(params.reference.move_duration):g} s", "configs/scenario.toml"],
             ["simulated time, time step", f"{scenario.n_steps * scenario.dt:g} s, {scenario.dt:g} s", "configs/scenario.toml"],
             ["integrator", scenario.integrator, "configs/scenario.toml"],
             ["RLS forgetting factor lambda", _fmt(float(params.controller.rls.forgetting), 4), "configs/controller.toml"],
