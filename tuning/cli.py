@@ -67,7 +67,7 @@ def run_jobs(job, out_root="results", config_dir=None, quick=False, seed=None, r
     out = Path(out_root) / "tuning"
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
-    ctx = J.Context(cfg, out, _read_summary(summary_path), paths)
+    ctx = J.Context(cfg, out, _read_summary(summary_path), config_dir)
     import faulthandler
     import signal
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>` prints every thread's stack (hangs)

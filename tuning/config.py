@@ -175,9 +175,11 @@ def load(path=None) -> dict:
     return validate(cfg, path)
 
 
-def scenario(cfg: dict, controller: str = "npic", n_steps: int | None = None) -> jb.Scenario:
-    """The paper's move from configs/scenario.toml with the tuning integrator and horizon."""
-    sc = jb.load_scenario(controller=controller)
+def scenario(cfg: dict, controller: str = "npic", n_steps: int | None = None,
+             base: jb.Scenario | None = None) -> jb.Scenario:
+    """The scenario of `base` (default: configs/scenario.toml) with the tuning integrator and
+    horizon."""
+    sc = (base or jb.load_scenario())._replace(controller=controller)
     return sc._replace(integrator=cfg["scenario"]["integrator"],
                        n_steps=int(n_steps or cfg["scenario"]["n_steps"]))
 

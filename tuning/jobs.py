@@ -67,17 +67,16 @@ class Context:
     """Config, nominal parameters, cached evaluators (one compile each) and the summary
     of earlier jobs (read-only here; the CLI merges each job's output into it)."""
 
-    def __init__(self, cfg, out, summary=None, config_paths=None):
+    def __init__(self, cfg, out, summary=None, config_dir=None):
         self.cfg, self.out = cfg, Path(out)
-        paths = config_paths or jb.config_paths(None)
-        self.base = jb.load_params(paths["brace"], paths["torso"], paths["controller"])
-        _, self.gain_sets, _ = jb.load_controller(paths["controller"])
+        setup = jb.load_setup(config_dir)
+        self.base, self.gain_sets, self._scenario = setup.params, setup.controller.gain_sets, setup.scenario
         self.spec = P.make_spec(self.base.controller, P.DEFAULT_SPEC, cfg["ranges"])
         self._evals = {}
         self.summary = summary if summary is not None else {}
 
     def scenario(self, controller="npic"):
-        return C.scenario(self.cfg, controller)
+        return C.scenario(self.cfg, controller, base=self._scenario)
 
     def evaluator(self, controller="npic", chunk=None):
         key = (controller, chunk)
