@@ -18,6 +18,7 @@ from ._types import Torso as Torso
 
 # Configs
 from ._config import ConfigError as ConfigError
+from ._config import ConfigWarning as ConfigWarning
 from ._config import config_paths as config_paths
 from ._config import load_scenario_dict as load_scenario_dict
 from ._loading import load_config as load_config

@@ -9,6 +9,7 @@ import difflib
 import importlib.resources
 import math
 import tomllib
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +52,9 @@ def config_paths(config_dir=None) -> dict:
     return out
 
 MM = 1e-3  # the unit of every config key ending in _mm
+MIN_DT = 1e-5  # s
+MAX_STEPS = 2_000_000
+MAX_MOVE_MM, MAX_MOVE_RAD = 100.0, 0.5  # largest move a scenario may ask for
 # Legs outside this range are not a brace's (usually a units mistake).
 MIN_LEG_LENGTH, MAX_LEG_LENGTH = 0.01, 2.0  # m
 # Platform Jacobians (dimensionless, see platform_condition_numbers) worse than this
@@ -60,6 +64,17 @@ MAX_PLATFORM_CONDITION = 1e4
 
 class ConfigError(ValueError):
     """A config file is malformed; the message names the file and the field."""
+
+
+class ConfigWarning(UserWarning):
+    """A config value is allowed but far outside the range of real braces or patients
+    (often a units mistake); the message names the file, the field and the range."""
+
+
+def _has_bool(value) -> bool:
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, list) and any(_has_bool(v) for v in value)
 
 
 class _Reader:
@@ -86,6 +101,8 @@ class _Reader:
             value = default
         else:
             value = self.table[key]
+        if _has_bool(value):  # numpy reads true as 1.0
+            self.fail(key, f"expected numbers, got a boolean in {value!r}")
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
@@ -105,6 +122,14 @@ class _Reader:
         if maximum is not None and arr > maximum:
             self.fail(key, f"must be <= {maximum}")
         return float(arr)
+
+    def plausible(self, key, arr, lo, hi, unit, what):
+        """Warn (ConfigWarning) where entries of arr lie outside [lo, hi] (a units check)."""
+        bad = np.asarray(arr)[(np.asarray(arr) < lo) | (np.asarray(arr) > hi)]
+        if bad.size:
+            warnings.warn(f"{self.path}: [{self.section}].{key}: {bad.ravel()[0]:g} {unit} is outside "
+                          f"{lo:g}-{hi:g} {unit}, the plausible range for {what} (check the units)",
+                          ConfigWarning, stacklevel=3)
 
     def string(self, key, choices, default=None):
         self.used.add(key)
@@ -248,6 +273,11 @@ def load_torso_arrays(path=None):
         rest_pose=t.array("rest_pose", (18,), default=np.zeros(18)),
     )
     t.done()
+    # Thoracic x stiffness in vivo is 2758 +/- 361 N/m (paper ref. [13]); a value 1000x off
+    # is a units mistake (N/mm), not a patient.
+    t.plausible("stiffness", out["stiffness"][:, :3], 100.0, 1e5, "N/m", "a torso's translational stiffness")
+    t.plausible("mass", out["mass"][:, :3], 0.0, 30.0, "kg", "the torso mass under one ring")
+    t.plausible("damping", out["damping"][:, :3], 0.0, 1e4, "N s/m", "a torso's translational damping")
     return out
 
 
@@ -260,6 +290,8 @@ def load_scenario_dict(path=None, extra_sections=()):
     _check_sections(path, data, ["simulation", "trajectory", *extra_sections])
     sim = _Reader(path, data, "simulation")
     dt = sim.number("dt_s", positive=True, maximum=0.1)
+    if dt < MIN_DT:
+        sim.fail("dt_s", f"{dt:g} s is below {MIN_DT:g} s (the 1 kHz control loop needs no finer step)")
     duration = sim.number("duration_s", positive=True)
     integrator = sim.string("integrator", ["rk4", "semi_implicit_euler"], default="rk4")
     sim.done()
@@ -268,11 +300,21 @@ def load_scenario_dict(path=None, extra_sections=()):
     n_steps = int(round(duration / dt))
     if not math.isclose(n_steps * dt, duration, rel_tol=1e-9, abs_tol=1e-12):
         sim.fail("duration_s", f"{duration} s is not a whole number of steps of dt_s = {dt}")
+    if n_steps > MAX_STEPS:
+        sim.fail("duration_s", f"{n_steps} steps of {dt:g} s (more than {MAX_STEPS}: the per-step "
+                               "records would not fit in memory)")
 
     traj = _Reader(path, data, "trajectory")
     disp = traj.array("displacement_mm", (3, 6))
     t_move = traj.number("move_duration_s", positive=True)
     traj.done()
+    if np.max(np.abs(disp[:, :3])) > MAX_MOVE_MM or np.max(np.abs(disp[:, 3:])) > MAX_MOVE_RAD:
+        traj.fail("displacement_mm", f"a move beyond {MAX_MOVE_MM:g} mm or {MAX_MOVE_RAD:g} rad "
+                                     "leaves the brace's workspace")
+    small = np.abs(disp[:, 0])
+    if np.any((small > 0) & (small < 0.1)):
+        traj.plausible("displacement_mm", small[small > 0], 0.1, MAX_MOVE_MM, "mm",
+                       "a corrective x move (metres written in a mm field?)")
     if t_move > duration:
         traj.fail("move_duration_s", f"{t_move} s exceeds the simulation duration {duration} s")
     scenario = dict(

@@ -166,3 +166,37 @@ def test_mm_coordinates_declared_as_metres_are_rejected(tmp_path):
     path.write_text(_sub(BRACE_TEXT, 'units = "mm"', 'units = "m"'))
     with pytest.raises(jb.ConfigError, match=r"\[geometry\].a1/b1: leg 1 .*check `units`"):
         jb.load_config(path)
+
+
+def test_boolean_is_not_read_as_a_number(tmp_path):
+    path = tmp_path / "torso.toml"
+    path.write_text(_sub(TORSO_TEXT, "[0.5, 0.5, 0.5, 0.005625", "[true, 0.5, 0.5, 0.005625"))
+    with pytest.raises(jb.ConfigError, match=r"\[torso\].mass: expected numbers, got a boolean"):
+        jb.load_torso(path)
+
+
+def test_torso_stiffness_in_n_per_mm_warns(tmp_path):
+    path = tmp_path / "torso.toml"
+    path.write_text(TORSO_TEXT.replace("[2758.34, 2758.34, 2758.34,", "[2.75834, 2.75834, 2.75834,"))
+    with pytest.warns(jb.ConfigWarning, match=r"\[torso\].stiffness: 2.75834 N/m is outside"):
+        jb.load_torso(path)
+
+
+@pytest.mark.parametrize("edit, field, words", [
+    (lambda t: _sub(t, "dt_s = 0.001", "dt_s = 1e-9"), "[simulation].dt_s", "below"),
+    (lambda t: _sub(t, "duration_s = 4.0", "duration_s = 1e6"), "[simulation].duration_s", "memory"),
+    (lambda t: t.replace("[-12.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "[-120.0, 0.0, 0.0, 0.0, 0.0, 0.0]"),
+     "[trajectory].displacement_mm", "workspace"),
+])
+def test_scenario_beyond_what_the_brace_or_memory_allows_is_rejected(edit, field, words, tmp_path):
+    path = tmp_path / "scenario.toml"
+    path.write_text(edit(SCENARIO_TEXT))
+    with pytest.raises(jb.ConfigError, match=re.escape(field) + ".*" + words):
+        jb.load_scenario_dict(path)
+
+
+def test_a_move_in_metres_written_as_mm_warns(tmp_path):
+    path = tmp_path / "scenario.toml"
+    path.write_text(SCENARIO_TEXT.replace("[-12.0, 0.0, 0.0,", "[-0.012, 0.0, 0.0,"))
+    with pytest.warns(jb.ConfigWarning, match="metres written in a mm field"):
+        jb.load_scenario_dict(path)
