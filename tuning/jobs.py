@@ -117,6 +117,17 @@ def _to_within(history, key_x, target):
     return None
 
 
+def _eval_one(ev, base, ctrl) -> dict:
+    """Loss, terms and per-ring metrics of one controller on the nominal patient."""
+    loss, terms, m = ev(O.broadcast(base._replace(controller=ctrl), 1))
+    return dict(
+        loss=float(loss[0]), terms={k: float(v[0]) for k, v in terms.items()},
+        position_mpe=np.asarray(m.position_mpe[0]).tolist(),
+        position_final_error_pct=np.asarray(m.position_final_error_pct[0]).tolist(),
+        stiffness_mpe=np.asarray(m.stiffness_mpe[0]).tolist(),
+        status=jb.STATUS_NAMES[int(m.status[0])])
+
+
 def job_tune(ctx: Context, resume=False):
     cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
     tc = cfg["tuner"]
@@ -147,6 +158,8 @@ def job_tune(ctx: Context, resume=False):
     log(f"CMA-ES: best loss {cm['best_loss']:.4f} after {cm['history'][-1]['rollouts']} rollouts")
     sets = baselines.gain_set_losses(ev_pop, base, {"set1": ctx.gain_sets["set1"],
                                                      "set2": ctx.gain_sets["set2"]})
+    for name in sets:  # the report quotes the gain values
+        sets[name]["gains"] = np.asarray(ctx.gain_sets[name]).round(6).tolist()
     best = min(res.best_loss, cm["best_loss"])
     target = best + 0.01 * abs(best)
     summary = dict(
@@ -166,18 +179,24 @@ def job_tune(ctx: Context, resume=False):
                  compile_s=compile_cma,
                  rollouts_to_1pct=_to_within(cm["history"], "rollouts", target),
                  seconds_to_1pct=_to_within(cm["history"], "time_s", target)),
-        gain_sets=sets, best_loss_either=best)
-    # tuned gains on the same evaluator for the table
-    ctrl = P.set_(spec, base.controller, res.best_x)
-    loss, terms, m = ev_pop(O.broadcast(base._replace(controller=ctrl), 1))
-    summary["gradient"]["eval"] = dict(
-        loss=float(loss[0]), terms={k: float(v[0]) for k, v in terms.items()},
-        position_mpe=np.asarray(m.position_mpe[0]).tolist(),
-        position_final_error_pct=np.asarray(m.position_final_error_pct[0]).tolist(),
-        stiffness_mpe=np.asarray(m.stiffness_mpe[0]).tolist(),
-        status=jb.STATUS_NAMES[int(m.status[0])])
+        gain_sets=sets, best_loss_either=best,
+        # what the report states about the setup: the penalties' limits and the machine
+        limits=dict(pressure_kpa=float(cfg["limits"]["pressure_kpa"]),
+                    actuator_force_n=float(np.min(base.brace.max_force)),
+                    stroke_mm=float(np.min(base.brace.stroke)) * 1e3),
+        machine=_machine())
+    # tuned gains (both optimisers) on the same evaluator for the table
+    summary["gradient"]["eval"] = _eval_one(ev_pop, base, P.set_(spec, base.controller, res.best_x))
+    summary["cma"]["eval"] = _eval_one(ev_pop, base, P.set_(spec, base.controller, cm["best_x"]))
     return JobOutput({"tune": summary}, tables={"tune_cma.csv": cm["history"]},
                      figures=((report.plot_tuning, (res.history, cm["history"], sets, P.labels(spec))),))
+
+
+def _machine() -> dict:
+    import os
+
+    import jax
+    return dict(backend=jax.default_backend(), xla_devices=len(jax.devices()), cpu_count=os.cpu_count())
 
 
 def job_mc(ctx: Context, n=None):
@@ -309,7 +328,18 @@ def job_landscape(ctx: Context):
         for c, d in kd.items() for x, ss, s, fe, pm, pf, pp in zip(
             d["kd"], d["steady_state_pct"], d["status"], d["position_final_error_pct"].mean(-1),
             d["position_mpe"].mean(-1), d["peak_force"].max(-1), d["peak_pressure_kpa"].max(-1))]
+    low = []  # non-diverged pair-grid points with position MPE < 4 % (the paper's range)
+    for p, d in pr.items():
+        if p == "values":
+            continue
+        n1, n2 = p.split("-")
+        pm = d["position_mpe"].mean(-1)
+        for i, j in zip(*np.nonzero((d["status"] != jb.STATUS_DIVERGED) & (pm < 4.0))):
+            low.append({"pair": p, n1: float(vals[i]), n2: float(vals[j]), "position_mpe": float(pm[i, j]),
+                        "stiffness_mpe": float(d["stiffness_mpe"][i, j].mean()),
+                        "impedance_mpe": float(d["impedance_mpe"][i, j].mean())})
     summary = dict(
+        pairs_low_position=low,
         tied_stable_interval=[lo, hi],
         tied_grid=[float(ks[0]), float(ks[40]), 41], tied_extra=ks[41:].tolist(),
         tied_status={str(k): jb.STATUS_NAMES[int(s)] for k, s in zip(ks, tied["status"])},
@@ -377,7 +407,16 @@ def job_pareto(ctx: Context):
         weight_sweep=[dict(w_position=float(a), label=labels[i], position_mpe=float(xs[i]),
                            impedance_mpe=float(ys[i])) for a, i in zip(w, picks)],
         paper_points=points, traced=traced, steady_state_final_error_pct=100 * kt / (kt + kd),
-        meets_design_criteria=meets)
+        meets_design_criteria=meets, torso_stiffness_n_per_m=kt, desired_stiffness_n_per_m=kd)
+    fx, fy = np.asarray(fin_x), np.asarray(fin_y)  # end of the runs, per ring (right panel)
+    sel_x, sel_y = fx < 4.0, fy < 1.0
+    summary["final_per_ring"] = dict(
+        n=int(fx.size), n_position_below_4=int(sel_x.sum()), n_stiffness_below_1=int(sel_y.sum()),
+        n_both=int(np.sum(sel_x & sel_y)),
+        stiffness_error_pct_range_where_position_below_4=(
+            [float(fy[sel_x].min()), float(fy[sel_x].max())] if sel_x.any() else None),
+        position_error_pct_range_where_stiffness_below_1=(
+            [float(fx[sel_y].min()), float(fx[sel_y].max())] if sel_y.any() else None))
     eps = np.linspace(0.005, 0.95, 400)
     bound = np.abs(kd - kt * (1 - eps) / eps) / kd * 100  # K^ = F/e = K_T (1 - eps) / eps
     summary["steady_state_relation"] = (
@@ -435,15 +474,16 @@ def job_criteria(ctx: Context):
     base = ctx.base
     c0 = base.controller
     gains = {"set 1": P.with_gain_set(c0, ctx.gain_sets["set1"]), "tuned": ctx.tuned_ctrl()}
+    scale = 1e-6  # P(0) factor of the "desired" start
     rows, ctrls = [], []
     for (gname, c), kd, start in itertools.product(gains.items(), (3500.0, 70000.0), ("zero", "desired")):
         c = c._replace(desired_stiffness=np.full(3, kd))
         if start == "desired":
             th = np.stack([c.desired_mass, c.desired_damping, c.desired_stiffness], -1)
-            c = c._replace(rls=c.rls._replace(theta0=th, covariance0=c.rls.covariance0 * 1e-6,
-                                              covariance_max_trace=c.rls.covariance_max_trace * 1e-6))
+            c = c._replace(rls=c.rls._replace(theta0=th, covariance0=c.rls.covariance0 * scale,
+                                              covariance_max_trace=c.rls.covariance_max_trace * scale))
         ctrls.append(c)
-        rows.append(dict(gains=gname, kd=kd, rls_start=start))
+        rows.append(dict(gains=gname, kd=kd, rls_start=start, covariance0_scale=scale if start == "desired" else 1.0))
     import jax
     batch = O.broadcast(base, len(ctrls))._replace(controller=jax.tree.map(lambda *a: np.stack(a), *ctrls))
     loss, terms, m = ctx.evaluator("npic")(batch)
