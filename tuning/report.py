@@ -249,7 +249,10 @@ def _sec_setup(f):
     L.append(
         f"Setup: the full brace model (the core's `_period`), {st['controller'].upper()} with RLS from theta0 = 0 "
         f"as configured, the paper's {_g(st['move_mm'])} mm move, {st['integrator']}, dt = {_g(st['dt_ms'])} ms, "
-        f"{st['n_steps']} steps ({_g(st['move_s'])} s move + {_g(st['hold_s'])} s hold) for every tuning job"
+        f"{st['n_steps']} steps ("
+        + (f"{_g(st['move_s'])} s move + {_g(st['hold_s'])} s hold" if st["hold_s"] and st["hold_s"] > 0 else
+           f"the first {_g(st['n_steps'] * st['dt_ms'] / 1e3)} s of the {_g(st['move_s'])} s move")
+        + ") for every tuning job"
         + (f"; the benchmark uses a {st['benchmark_n_steps']}-step horizon (`benchmark.json`)"
            if st["benchmark_n_steps"] and st["benchmark_n_steps"] != st["n_steps"] else "") + ". "
         f"Loss (`summary.json` config [loss]): {terms} + {pw_txt}squared-hinge penalties ({pen}) "
@@ -718,7 +721,16 @@ def render(f: dict) -> str:
     L += _sec_criteria(f)
     L += _sec_benchmark(f)
     L += _sec_caveats(f)
-    return "\n".join(L)
+    out = []
+    for line in L:  # consecutive prose lines are separate paragraphs
+        if out and _prose(line) and _prose(out[-1]):
+            out.append("")
+        out.append(line)
+    return "\n".join(out)
+
+
+def _prose(line):
+    return bool(line) and not line.startswith(("|", "-", "#", " "))
 
 
 def write_report(out, summary):
