@@ -96,9 +96,9 @@ def synthetic_summary():
         monte_carlo=dict(n_patients=100, seed=0, scenario=dict(n_steps=3000), results={
             "PIC": _mc_result(36.1, 28.4, 7.7), "NPIC set 1": _mc_result(36.1, 28.4, 7.7),
             "NPIC set 2": _mc_result(1e9, 80.0, 100.0, diverged=100), "NPIC tuned": _mc_result(31.4, 28.4, 3.0)}),
-        pareto=dict(n_points=50, front=[], traced=[dict(w_position=0.02, gains=dict(k1=[-0.51] * 3, k2=[-0.13, -0.16, -0.14],
-                                                                                    k3=[-0.03, -0.06, -0.04]),
-                                                        impedance_mpe=7.16)],
+        pareto=dict(n_points=50, front=[],
+                    traced=[dict(w_position=0.02, impedance_mpe=7.16,
+                                 gains=dict(k1=[-0.51] * 3, k2=[-0.13, -0.16, -0.14], k3=[-0.03, -0.06, -0.04]))],
                     paper_points={"NPIC set 1": dict(position_mpe=28.5, impedance_mpe=9.31, final_error_pct=44.07,
                                                      status="ok")},
                     steady_state_final_error_pct=44.075, meets_design_criteria=[],
@@ -160,4 +160,4 @@ def test_design_criteria_verdict_follows_the_rows():
     s["criteria"][0].update(position_mpe=3.0, mass_mpe=0.5, damping_mpe=0.5, stiffness_mpe=0.5, meets_criteria=True)
     s["pareto"]["meets_design_criteria"] = ["set 1"]
     text = _render(s)
-    assert "Yes with the stated K_d = 3500 N/m" in text and "1 evaluated points meet both" in text
+    assert "Yes with the stated K_d = 3500 N/m" in text and "1 evaluated point(s) meet both" in text

@@ -8,7 +8,6 @@ value that an older summary lacks is None: the report says so instead of guessin
 
 import csv
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -317,7 +316,8 @@ def sweep(s, files) -> dict | None:
         rows=sw, grid=d0["grid"], stiffness=ks, damping=d0["damping_ns_per_m"], kd=kd, steady=steady,
         final_is_steady=bool(steady) and all(
             abs(sw[n]["final_error_range"][i] - steady[i]) < 0.05 for n in names for i in (0, 1)),
-        diffs=diffs, alike=diffs["position_mpe_range"] < ALIKE_PCT_POINTS and diffs["final_error_range"] < ALIKE_PCT_POINTS,
+        diffs=diffs,
+        alike=diffs["position_mpe_range"] < ALIKE_PCT_POINTS and diffs["final_error_range"] < ALIKE_PCT_POINTS,
         n_diverged=sum(d["n_diverged"] for d in sw.values()),
         chunk=_get(s, "config", "monte_carlo", "chunk"))
 
@@ -329,7 +329,8 @@ def monte_carlo(s, files) -> dict | None:
     res = mc["results"]
     ok = {n: d for n, d in res.items() if d["status_counts"].get("diverged", 0) < d["n_patients"]}
     means = {n: d["metrics"]["position_mpe"]["mean"] for n, d in ok.items()}
-    spread = max(abs(a - b) for m1 in means.values() for m2 in means.values() for a, b in zip(m1, m2)) if means else None
+    spread = (max(abs(a - b) for m1 in means.values() for m2 in means.values() for a, b in zip(m1, m2))
+              if means else None)
     return dict(
         n_patients=mc["n_patients"], seed=mc["seed"], patients=_get(s, "config", "patients"),
         n_steps=_get(mc, "scenario", "n_steps"), results=res, ok=list(ok),

@@ -226,8 +226,11 @@ def _table(header, rows):
     return out
 
 
+MODES = {"rev": "reverse", "fwd": "forward"}
+
+
 def _sec_setup(f):
-    st, g = f["setup"], f["gains"]
+    st = f["setup"]
     L = []
     terms = " + ".join(("" if w == 1 else f"{_g(w)} x ") + k.replace("_mpe", " MPE").replace("stiffness", "K^")
                        .replace("position", "position").replace("mass", "M^").replace("damping", "C^")
@@ -259,7 +262,8 @@ def _sec_setup(f):
         f"+ {_g(st['divergence'])} if diverged. Tuned: {tuned}{per} ({st['n_tuned']} parameters{box_txt}).")
     m = st["machine"]
     if m:
-        src = "" if f["setup"]["machine_source"] == "summary" else " (as `benchmark.json` records the machine)"
+        src = ("" if f["setup"]["machine_source"] == "summary" else
+               " (not in this summary; as `benchmark.json`, from the same folder, records it)")
         L.append(f"Machine{src}: {m.get('cpu_count')} CPU cores, JAX backend `{m.get('backend')}`, "
                  f"{m.get('xla_devices')} XLA device(s); patient batches and CMA-ES populations are split over "
                  "the devices, the gradient tuner's single rollout runs on one.")
@@ -287,8 +291,8 @@ def _sec_gains(f):
                      _n(r["final_error_pct"], 2), _n(r["stiffness_mpe"], 3) if r["status"] != "diverged"
                      else _n(r["stiffness_mpe"], 1), _n(r["mass_mpe"], 2) if r["status"] != "diverged"
                      else _n(r["mass_mpe"], 1), r["status"] or (
-                         f"not diverged (loss < {_g(g['divergence'])})" if g["divergence"] and r["loss"] < g["divergence"]
-                         else "-")])
+                         f"not diverged (loss < {_g(g['divergence'])})"
+                         if g["divergence"] and r["loss"] < g["divergence"] else "-")])
     L += _table(["gains", "loss", "position MPE (%)", "final position error (%)", "K^ MPE (%)", "M^ MPE (%)",
                  "status"], rows)
     L.append("")
@@ -382,8 +386,9 @@ def _sec_optimisers(f):
         + ", "
         + (f"CMA-ES after {o['cma_rollouts_to_1pct']} rollouts and {_n(o['cma_seconds_to_1pct'], 1)} s"
            if o["cma_rollouts_to_1pct"] else "CMA-ES never")
-        + f". At the gradient run's wall time ({_n(o['grad_seconds'], 1)} s) CMA-ES had {_n(o['cma_at_grad_time'], 3)}. "
-        f"Compile times excluded from both and reported separately ({o['grad_mode']}-mode gradient "
+        + f". At the gradient run's wall time ({_n(o['grad_seconds'], 1)} s) CMA-ES had "
+        f"{_n(o['cma_at_grad_time'], 3)}. Compile times excluded from both and reported separately "
+        f"({MODES.get(o['grad_mode'], o['grad_mode'])}-mode gradient "
         f"{_n(o['grad_compile_s'], 0)} s, vmapped population of {o['popsize']}: {_n(o['cma_compile_s'], 0)} s).")
     txt = f"CMA-ES, given {_g(o['time_factor'])} times the time ({o['cma_rollouts']} rollouts), "
     if o["cma_lower"]:
@@ -589,7 +594,7 @@ def _sec_criteria(f):
         meets = c["pareto_meets"] or []
         txt += (f" No evaluated gain set ({c['n_points']} points: grids, gain sets, tuned, weight sweep) meets both "
                 "criteria in the time-mean sense either (left panel)." if not meets else
-                f" In the time-mean sense {len(meets)} evaluated points meet both (left panel): {', '.join(meets)}.")
+                f" In the time-mean sense {len(meets)} evaluated point(s) meet both (left panel): {', '.join(meets)}.")
     L.append(txt)
     if c["rows"]:
         if c["meet"]:
@@ -669,7 +674,8 @@ def _sec_caveats(f):
              "`jnp.linalg.cond` (SVD) in `forward_kinematics` and eigvals in `_stability.py` still call LAPACK; "
              "neither is used batched in a rollout.")
     if pv["grad_compile_s"] is not None:
-        L.append(f"- The {pv['grad_mode']}-mode gradient compiles in {_n(pv['grad_compile_s'], 0)} s in this run; "
+        L.append(f"- The {MODES.get(pv['grad_mode'], pv['grad_mode'])}-mode gradient compiles in "
+                 f"{_n(pv['grad_compile_s'], 0)} s in this run; "
                  f"forward mode (`jax.jacfwd`, {pv['n_tuned']} tangents) is the alternative (`[tuner] grad_mode`); "
                  "both agree with central differences (`tests/test_tuning_model.py`).")
     sw = f["sweep"]
@@ -735,8 +741,9 @@ def _prose(line):
 
 def write_report(out, summary):
     """REPORT.md in `out` from summary.json's entries (and the CSV / JSON files there)."""
-    from . import findings as F
     from jaxbrace.experiments import paper
+
+    from . import findings as F
 
     out = Path(out)
     npic1 = [v[0] for (sgp, c, gs), v in paper.TABLE5.items() if c == "NPIC" and gs == "set1"]
@@ -744,6 +751,6 @@ def write_report(out, summary):
     text = render(f)
     figs = [name for name in FIGURES if (out / name).exists()]
     if figs:
-        text += "\n## Figures\n\n" + "\n".join(f"- [`{n}`]({n})" for n in figs) + "\n"
+        text += "\n## Figures\n\n" + "\n\n".join(f"![{n}]({n})" for n in figs) + "\n"
     (out / "REPORT.md").write_text(text)
     return text
