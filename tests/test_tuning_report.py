@@ -160,4 +160,6 @@ def test_design_criteria_verdict_follows_the_rows():
     s["criteria"][0].update(position_mpe=3.0, mass_mpe=0.5, damping_mpe=0.5, stiffness_mpe=0.5, meets_criteria=True)
     s["pareto"]["meets_design_criteria"] = ["set 1"]
     text = _render(s)
-    assert "Yes with the stated K_d = 3500 N/m" in text and "1 evaluated point(s) meet both" in text
+    assert "Not with the stated K_d" not in text
+    assert "With the stated K_d = 3500 N/m some K1-K3 settings meet both" in text
+    assert "1 evaluated point(s) meet both" in text

@@ -16,6 +16,8 @@ import numpy as np
 ALIKE_PCT_POINTS = 0.1      # controllers "alike" when their mean errors differ by less
 NO_EFFECT_FRACTION = 0.05   # K1-K3 "do not move the position": their spread < 5 % of K_d's
 MARGINAL_PCT = 1.0          # an improvement below 1 % is "marginal"
+STEADY_PCT_POINTS = 0.5     # final errors "follow" K_T / (K_T + K_d) when within this
+FULL_PUSH_FRACTION = 0.1    # a peak pressure "is" the full push of the torso spring within 10 %
 POSITION_CRITERION_PCT = 4.0  # the paper's design criteria (position MPE, impedance MPEs)
 IMPEDANCE_CRITERION_PCT = 1.0
 
@@ -218,6 +220,13 @@ def optimisers(s, files) -> dict | None:
             at_bound.append((name, "lower", lo))
         elif hi is not None and all(abs(hi - x) < 0.01 for x in v):
             at_bound.append((name, "upper", hi))
+    last_improvement = None
+    if rows:
+        best_so_far, last_improvement = float("inf"), None
+        for x in rows:
+            if float(x["best_loss"]) < best_so_far:
+                best_so_far, last_improvement = float(x["best_loss"]), int(x["iteration"])
+    max_iters = _get(cfg, "tuner", "max_iters")
     s_per_iter = g["seconds"] / g["iterations"]
     s_per_rollout = c["seconds"] / c["rollouts"]
     return dict(
@@ -225,6 +234,8 @@ def optimisers(s, files) -> dict | None:
         grad_rollouts_to_1pct=g.get("rollouts_to_1pct"), grad_seconds_to_1pct=g.get("seconds_to_1pct"),
         cma_rollouts_to_1pct=c.get("rollouts_to_1pct"), cma_seconds_to_1pct=c.get("seconds_to_1pct"),
         grad_seconds=g["seconds"], grad_loss=g["loss"], grad_iterations=g["iterations"], grad_at_1pct=grad_at,
+        max_iters=max_iters, grad_stopped_early=max_iters is not None and g["iterations"] < max_iters,
+        grad_last_improvement=last_improvement,
         cma_at_grad_time=c.get("best_loss_at_gradient_wall_time"),
         grad_compile_s=g.get("compile_s"), cma_compile_s=c.get("compile_s"),
         grad_mode=_get(cfg, "tuner", "grad_mode"), popsize=_get(cfg, "cma", "popsize"),
@@ -288,7 +299,8 @@ def landscape(s, files, paper_position=None) -> dict | None:
         kd=ref["kd"], kd_steady=ref["steady_state_pct"], kd_final=kd_fin,
         kd_pressure={c: d["peak_pressure_kpa"] for c, d in kd.items()},
         kd_status={c: d["status"] for c, d in kd.items()},
-        max_vs_steady=max_vs_steady, pic_vs_npic=pic_vs_npic, k_t=k_t,
+        max_vs_steady=max_vs_steady, follows_steady=max_vs_steady < STEADY_PCT_POINTS,
+        pic_vs_npic=pic_vs_npic, k_t=k_t,
         kd_for_4pct=k_t * (100 - POSITION_CRITERION_PCT) / POSITION_CRITERION_PCT,
         kd_for_4pct_factor=(100 - POSITION_CRITERION_PCT) / POSITION_CRITERION_PCT,
         crit=crit, move_mm=abs(1e3 * max(_get(s, "tune", "scenario", "displacement") or [0.0], key=abs)),
@@ -356,8 +368,13 @@ def criteria(s, files) -> dict | None:
     nominal = [r for r in rows if r["kd"] == kd]
     meet = [r for r in rows if r["meets_criteria"]]
     stiff = [r for r in rows if r["kd"] != kd]
+    fr = _get(pa, "final_per_ring")
+    by_any_gains = not (_get(pa, "meets_design_criteria") or (fr and fr["n_both"]))
     return dict(
         rows=rows, kd=kd, k_t=k_t, e_nominal=e_nom, k_hat_at_4=k_hat_at_4,
+        no_gains_meet=by_any_gains and not any(r["meets_criteria"] for r in nominal if r["rls_start"] == "zero"),
+        steady_state_holds=bool(lnd and lnd["follows_steady"]),
+        meet_only_other_kd=bool(meet) and all(r["kd"] != kd for r in meet),
         stiffness_error_at_4=abs(kd - k_hat_at_4) / kd * 100 if k_hat_at_4 and kd else None,
         nominal_met=any(r["meets_criteria"] for r in nominal),
         nominal_zero_met=any(r["meets_criteria"] for r in nominal if r["rls_start"] == "zero"),

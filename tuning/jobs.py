@@ -483,7 +483,8 @@ def job_criteria(ctx: Context):
             c = c._replace(rls=c.rls._replace(theta0=th, covariance0=c.rls.covariance0 * scale,
                                               covariance_max_trace=c.rls.covariance_max_trace * scale))
         ctrls.append(c)
-        rows.append(dict(gains=gname, kd=kd, rls_start=start, covariance0_scale=scale if start == "desired" else 1.0))
+        rows.append(dict(gains=gname, kd=kd, rls_start=start,
+                         covariance0_scale=scale if start == "desired" else 1.0))
     import jax
     batch = O.broadcast(base, len(ctrls))._replace(controller=jax.tree.map(lambda *a: np.stack(a), *ctrls))
     loss, terms, m = ctx.evaluator("npic")(batch)

@@ -11,6 +11,8 @@ import numpy as np  # noqa: E402
 
 import jaxbrace as jb  # noqa: E402
 
+from . import findings as F  # noqa: E402
+
 DPI = 90
 
 
@@ -311,6 +313,8 @@ def _sec_gains(f):
                 txt += (f"K1 is pushed to {_n(g['k1_max'], 3)}, the edge of the stable region"
                         + (f" (K1 = K2 = K3 = {_g(g['tied_first_diverged_above'])} diverges)"
                            if g["tied_first_diverged_above"] is not None else "") + ", and ")
+            else:
+                txt += "it "
             txt += (f"trades the mass estimate ({_n(g['mass_set1'], 1)} -> {_n(g['mass_tuned'], 1)} % error) for a "
                     f"better stiffness estimate ({_n(g['stiff_set1'], 1)} -> {_n(g['stiff_tuned'], 1)} %).")
         else:
@@ -395,7 +399,10 @@ def _sec_optimisers(f):
         bound = "; ".join(f"{n.upper()} at its {side} bound {_g(v)}" for n, side, v in o["cma_at_bound"])
         txt += (f"then finds a lower point ({_n(o['cma_loss'], 3)})"
                 + (f" in another basin ({bound})" if bound else "")
-                + ": the gradient run stops at a local optimum"
+                + (": the gradient run stops early at a local optimum" if o["grad_stopped_early"] else
+                   f": the gradient run used all its {o['max_iters']} iterations"
+                   + (f" (last improvement at iteration {o['grad_last_improvement']})"
+                      if o["grad_last_improvement"] else "") + ", in another region")
                 + (" near the K1 = 1 stability edge" if f["gains"] and f["gains"]["k1_at_edge"] else "") + ".")
     else:
         txt += f"does not find a lower point than the gradient's ({_n(o['cma_loss'], 3)} vs {_n(o['grad_loss'], 3)})."
@@ -421,7 +428,9 @@ def _sec_landscape(f):
     la = f["landscape"]
     if la is None:
         return ["### 3. K1-K3 and K_d", "", "`landscape` has not run.", ""]
-    L = ["### 3. K1-K3 do not move the position; K_d does (the consistency question)", ""]
+    head = ("K1-K3 do not move the position" if la["confirmed"] else "K1-K3 move the position") + (
+        "; K_d does" if la["follows_steady"] else "")
+    L = [f"### 3. {head} (the consistency question)", ""]
     verdict = ("**confirmed on the full model**" if la["confirmed"] else
                "**not confirmed on the full model**: K1-K3 do move the final position")
     same = la["same_final"]
@@ -453,23 +462,31 @@ def _sec_landscape(f):
     crit = {r["kd"]: r for r in la["crit"]}
     nominal = min(crit) if crit else None
     stiff = max(crit) if crit else None
+    relation = (f"- K_d moves the position as K_T / (K_T + K_d) (final error within {_n(la['max_vs_steady'], 3)} "
+                "points of it" if la["follows_steady"] else
+                f"- The final position error does not follow K_T / (K_T + K_d) here (up to "
+                f"{_n(la['max_vs_steady'], 1)} points from it")
     L.append(
-        f"- K_d moves the position as K_T / (K_T + K_d) (final error within {_n(la['max_vs_steady'], 3)} points of it "
-        f"over the sweep{agree}; `landscape_kd.csv`, table below): {_n(la['kd_final'][names[0]][0], 2)} % at "
+        relation + f" over the sweep{'' if la['follows_steady' ] else ': the runs end before the steady state'}"
+        f"{agree}; `landscape_kd.csv`, table below): "
+        f"{_n(la['kd_final'][names[0]][0], 2)} % at "
         f"{_g(kd[0])} N/m"
         + (f", {_n(crit[nominal]['final_error_pct'], 2)} % at {_g(nominal)}" if nominal else "")
         + (f", {_n(crit[stiff]['final_error_pct'], 2)} % at {_g(stiff)}" if stiff and stiff != nominal else "")
-        + f", {_n(la['kd_final'][names[0]][-1], 2)} % at {_g(kd[-1])} N/m. Position error < 4 % needs "
-        f"K_d > {_g(la['kd_for_4pct_factor'])} K_T ~ {_g(la['kd_for_4pct'])} N/m (K_T = {_n(la['k_t'], 0)} N/m).")
+        + f", {_n(la['kd_final'][names[0]][-1], 2)} % at {_g(kd[-1])} N/m."
+        + (f" Position error < 4 % needs K_d > {_g(la['kd_for_4pct_factor'])} K_T ~ {_g(la['kd_for_4pct'])} N/m "
+           f"(K_T = {_n(la['k_t'], 0)} N/m)." if la["follows_steady"] else ""))
     if nominal and stiff and stiff != nominal:
         p0, p1 = crit[nominal]["peak_pressure_kpa"], crit[stiff]["peak_pressure_kpa"]
         force = la["k_t"] * la["move_mm"] * 1e-3
-        push = (f", i.e. the full push of the torso spring over {_g(la['move_mm'])} mm ({_n(force, 0)} N"
-                + (f", {_n(force / la['pad_area_m2'] * 1e-3, 0)} kPa on the {_g(la['pad_area_m2'] * 1e4)} cm^2 pad)"
-                   if la["pad_area_m2"] else ")")) if p1 > p0 else ""
+        full = force / la["pad_area_m2"] * 1e-3 if la["pad_area_m2"] else None
+        push = ""
+        if full and abs(p1 - full) < F.FULL_PUSH_FRACTION * full:  # the stiff brace pushes the whole move
+            push = (f", i.e. the full push of the torso spring over {_g(la['move_mm'])} mm ({_n(force, 0)} N, "
+                    f"{_n(full, 0)} kPa on the {_g(la['pad_area_m2'] * 1e4)} cm^2 pad)")
         L.append(f"  The cost is the interaction force: peak pad pressure "
                  f"{'rises' if p1 > p0 else 'changes'} from {_n(p0, 1)} kPa (K_d = {_g(nominal)}) to {_n(p1, 1)} kPa "
-                 f"({_g(stiff)}){push}." + (" Accurate position is a stiff brace." if p1 > p0 else ""))
+                 f"({_g(stiff)}){push}." + (" Accurate position is a stiff brace." if push else ""))
     low = la["pairs_low"]
     paper = la["paper_position"]
     paper_txt = f" (the paper's NPIC set 1: {_rng(paper, 1)} %)" if paper else ""
@@ -477,9 +494,11 @@ def _sec_landscape(f):
         pos = _rng([min(p["position_mpe"] for p in low), max(p["position_mpe"] for p in low)], 1)
         kh = _rng([min(p["stiffness_mpe"] for p in low), max(p["stiffness_mpe"] for p in low)], 0)
         where = "; ".join(sorted({p["pair"] for p in low}))
+        large = min(p["stiffness_mpe"] for p in low) > 100.0  # every one of them: K^ more than double K_d
         L.append(f"- Pairs of gains (third gain 0): {len(low)} non-diverged grid points ({where}) have position MPE "
-                 f"{pos} %{paper_txt}, but their K^ error is {kh} %: the estimator is consistent (K^ = F/e), so a "
-                 "small e means K^ >> K_d.")
+                 f"{pos} %{paper_txt}, " + (
+                     f"but their K^ error is {kh} %: the estimator is consistent (K^ = F/e), so a small e means "
+                     "K^ >> K_d." if large else f"with a K^ error of {kh} %."))
     elif la["pairs_front_low"]:
         fl = la["pairs_front_low"]
         pos = _rng([min(p["position_mpe"] for p in fl), max(p["position_mpe"] for p in fl)], 1)
@@ -504,11 +523,13 @@ def _sec_sweep(f):
          f"damping {_rng(sw['damping'], 0)} N s/m)", ""]
     names = list(sw["rows"])
     same = "almost the same map" if sw["alike"] else "different maps"
-    steady = (f" (= K_T/(K_T+K_d) of the softest and stiffest torso: {_rng(sw['steady'], 1)} %)"
-              if sw["final_is_steady"] else "")
+    steady = ("final error = K_T/(K_T+K_d) of the softest and stiffest torso "
+              f"({_rng(sw['steady'], 1)} %); " if sw["final_is_steady"] else
+              f"final error not K_T/(K_T+K_d) of the torso ({_rng(sw['steady'], 1)} %: not at steady state); "
+              if sw["steady"] else "")
     L.append(f"{' and '.join(names)} are {same} (range ends differ by at most "
              f"{_n(sw['diffs']['position_mpe_range'], 3)} points in position MPE, "
-             f"{_n(sw['diffs']['impedance_mpe_range'], 2)} in impedance MPE); final error{steady}; "
+             f"{_n(sw['diffs']['impedance_mpe_range'], 2)} in impedance MPE); {steady}"
              + ("nothing diverged." if sw["n_diverged"] == 0 else f"{sw['n_diverged']} grid points diverged."))
     L.append("")
     L += _table(["controller", "position MPE (%)", "final error (%)", "impedance MPE (%)", "diverged"],
@@ -570,13 +591,17 @@ def _sec_criteria(f):
     if c is None:
         return []
     L = ["### 6. Can the design criteria (position < 4 %, every impedance MPE < 1 %) be met?", ""]
-    txt = ("Not" if not c["nominal_zero_met"] else "Yes") + f" with the stated K_d = {_g(c['kd'])} N/m"
-    if not c["nominal_zero_met"]:
-        txt += (f", by any K1-K3: a consistent RLS at steady state gives K^ = F/e = K_T (1 - e)/e, so K^ = K_d forces "
-                f"e = K_T/(K_T + K_d) = {_n(c['e_nominal'], 0)} %, and e = 4 % forces K^ = {_g(c['k_hat_at_4'])} N/m, "
-                f"a stiffness error of {_n(c['stiffness_error_at_4'], 0)} % (right panel of `pareto.png`).")
+    why = (f": a consistent RLS at steady state gives K^ = F/e = K_T (1 - e)/e, so K^ = K_d forces "
+           f"e = K_T/(K_T + K_d) = {_n(c['e_nominal'], 0)} %, and e = 4 % forces K^ = {_g(c['k_hat_at_4'])} N/m, "
+           f"a stiffness error of {_n(c['stiffness_error_at_4'], 0)} % (right panel of `pareto.png`)")
+    if c["no_gains_meet"]:
+        txt = (f"Not with the stated K_d = {_g(c['kd'])} N/m, by any K1-K3"
+               + (why if c["steady_state_holds"] else "") + ".")
     else:
-        txt += "."
+        txt = (f"With the stated K_d = {_g(c['kd'])} N/m some K1-K3 settings meet both (below)"
+               + ("" if c["steady_state_holds"] else
+                  ", in runs that end before the steady state (where K^ = K_d would force "
+                  f"e = K_T/(K_T + K_d) = {_n(c['e_nominal'], 0)} %)") + ".")
     fr = c["final_per_ring"]
     if fr:
         if fr["n_position_below_4"]:
@@ -592,13 +617,14 @@ def _sec_criteria(f):
                 "`pareto.final_per_ring`.)")
     if c["n_points"] is not None:
         meets = c["pareto_meets"] or []
+        either = " either" if not (fr and fr["n_both"]) else ""
         txt += (f" No evaluated gain set ({c['n_points']} points: grids, gain sets, tuned, weight sweep) meets both "
-                "criteria in the time-mean sense either (left panel)." if not meets else
+                f"criteria in the time-mean sense{either} (left panel)." if not meets else
                 f" In the time-mean sense {len(meets)} evaluated point(s) meet both (left panel): {', '.join(meets)}.")
     L.append(txt)
     if c["rows"]:
         if c["meet"]:
-            variant = " and ".join(sorted({f"K_d = {_g(r['kd'])} N/m" for r in c["meet"]}))
+            variant = "K_d = " + " or ".join(_g(k) for k in c["meet_kd"]) + " N/m"
             scale = (f" with P(0) scaled by {_g(c['meet_scale'][0])}" if len(c["meet_scale"]) == 1 else
                      " with P(0) scaled down")
             start = (f" **and** RLS started at [M_d, C_d, K_d]{scale}" if c["meet_all_desired_start"] else "")
@@ -607,7 +633,9 @@ def _sec_criteria(f):
                    f"{' or '.join(c['meet_gains'])} gains")
             if c["meet_all_desired_start"]:
                 txt += (": the estimator that starts at the answer with no covariance does not move, so its \"error\" "
-                        "is near zero by construction, and the position accuracy comes from K_d, not from NPIC")
+                        "is near zero by construction"
+                        + (", and the position accuracy comes from K_d, not from NPIC"
+                           if c["meet_only_other_kd"] else ""))
             txt += "."
         else:
             txt = "No variant in `criteria.csv` meets both criteria."
@@ -682,7 +710,7 @@ def _sec_caveats(f):
     if sw and sw["chunk"]:
         n = int(sw["grid"].split("x")[0]) * int(sw["grid"].split("x")[1])
         L.append(f"- The sweep runs as one vmapped function over chunks of {sw['chunk']} "
-                 f"({-(-n // sw['chunk'])} calls of the same compiled function per controller), not literally one "
+                 f"({-(-n // sw['chunk'])} call(s) of the same compiled function per controller), not literally one "
                  "call (memory, and one compile for every batch size).")
     return L + [""]
 
@@ -742,8 +770,6 @@ def _prose(line):
 def write_report(out, summary):
     """REPORT.md in `out` from summary.json's entries (and the CSV / JSON files there)."""
     from jaxbrace.experiments import paper
-
-    from . import findings as F
 
     out = Path(out)
     npic1 = [v[0] for (sgp, c, gs), v in paper.TABLE5.items() if c == "NPIC" and gs == "set1"]
