@@ -68,7 +68,7 @@ def run_table4(params, scenario):
         rows.append(dict(ring=SGP[r], stiffness_n_per_m=float(coef[0]),
                          stderr_n_per_m=float(np.sqrt(cov[0, 0])), intercept_n=float(coef[1]),
                          through_origin_n_per_m=float(x[:, r] @ fx[:, r] / (x[:, r] @ x[:, r]))))
-    return rows, dict(x=x, fx=fx, t=np.asarray(traj.t))
+    return rows, dict(x=x, fx=fx, t=np.asarray(traj.t), full=(np.asarray(q), np.asarray(qd), np.asarray(qdd)))
 
 
 def run_sensitivity(params, gain_sets, scenario, log, quick=False):
@@ -198,6 +198,55 @@ def _plot_table4(data, rows, path):
     plt.close(fig)
 
 
+def _plot_window(rows, window, path):
+    import matplotlib.pyplot as plt
+
+    t = np.array([r["window_s"] for r in rows])
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    for name, style in (("PIC", "-"), ("NPIC_set1", "--")):
+        for r, s in enumerate(SGP):
+            ax.plot(t, [row[f"{name}_{s}"] for row in rows], style, lw=1.2 if r == 0 else 0.8,
+                    label=f"{name.replace('_', ' ')}" if r == 0 else None)
+    lo, hi = (min(PAPER_TABLE5[(s, "PIC", "set1")][0] for s in SGP), max(PAPER_TABLE5[(s, "PIC", "set1")][0] for s in SGP))
+    ax.axhspan(lo, hi, color="C1", alpha=0.2, label="paper PIC (set 1)")
+    lo, hi = (min(PAPER_TABLE5[(s, "NPIC", "set1")][0] for s in SGP), max(PAPER_TABLE5[(s, "NPIC", "set1")][0] for s in SGP))
+    ax.axhspan(lo, hi, color="C2", alpha=0.2, label="paper NPIC (set 1)")
+    ax.axvline(window["full_window_s"], color="k", lw=0.8, ls=":", label="our horizon")
+    ax.set_xlabel("averaging window T (s): mean over [0, T]")
+    ax.set_ylabel("mean position error (% of the move)")
+    ax.legend(fontsize=7)
+    ax.set_title("Table 5's position MPE against the averaging window (three rings overlap)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def run_analyses(params, gain_sets, scenario, runs, t4data, out, log, quick=False):
+    """Window study, NPIC with K3 >= 1, Table 4 regressions and bootstrap; writes their CSVs.
+
+    quick: the window study uses the Table 5 runs only and the K3 >= 1 grid is skipped.
+    Returns the summary entries (dict).
+    """
+    from . import reproduction_analyses as A
+
+    log("  analyses: mean position error against the averaging window")
+    window, window_rows = A.run_window_study(params, gain_sets, scenario, runs, quick=quick)
+    _write_csv(out / "window_position.csv", window_rows)
+    _plot_window(window_rows, window, out / "window_position.png")
+    high_k3 = None
+    if not quick:
+        log(f"  analyses: NPIC with K3 >= 1 ({len(A.high_k3_grid())} gain points, one vmapped batch)")
+        high_k3 = A.run_high_k3_gains(params, scenario, runs["PIC"][1])
+        _write_csv(out / "high_k3_gains.csv", high_k3["rows"])
+    log("  analyses: Table 4 regressions and bootstrap")
+    t4 = A.run_table4_analyses(params, t4data)
+    _write_csv(out / "table4_regression.csv", t4["rows"])
+    return dict(window=window, high_k3=high_k3, table4_analyses=t4,
+                gain_sets={k: np.asarray(v).tolist() for k, v in gain_sets.items()},
+                torso_stiffness_x=float(params.torso.stiffness[0, 0]),
+                desired_stiffness_x=float(params.controller.desired_stiffness[0]))
+
+
 def _write_csv(path, rows):
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -271,6 +320,7 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
     _write_csv(out / "sensitivity.csv", sens)
     variants = run_variants(params, scenario)
     _write_csv(out / "position_variants.csv", variants)
+    analyses = run_analyses(params, gain_sets, scenario, runs, t4data, out, log, quick=quick)
 
     log("[5/5] report")
     k_t = float(params.torso.stiffness[0, 0])
@@ -282,6 +332,10 @@ def run_reproduce(out_root="results", config_dir=None, quick=False, log=print):
                       move_duration=scenario.move_duration),
         seconds=time.time() - start,
     )
+    summary.update(analyses)
+    from .reproduction_verdicts import verdicts
+
+    summary["verdicts"] = [dict(claim=c, verdict=v, why=w) for c, v, w in verdicts(summary)]
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     from .reproduction_report import write_report
 
