@@ -46,7 +46,7 @@ def test_an_order_that_holds_in_every_variant_holds():
 
 def test_an_order_that_reverses_inside_the_sensitivity_table_is_no_material_difference():
     s = _summary([("baseline", "-", SMALLER), ("a", "1", REVERSED), ("b", "2", SMALLER)])
-    claim, verdict, why = V.claim_damping_stiffness_set1(s)
+    _, verdict, why = V.claim_damping_stiffness_set1(s)
     assert verdict == V.NO_DIFFERENCE
     assert "1 of 2: a = 1" in why and "marginally" not in why
 
@@ -79,7 +79,7 @@ def test_frozen_estimator_set2_with_smaller_npic_error_is_not_the_papers_picture
     frozen = {"NPIC set2": dict(status="ok", pos=19.42, final=8.1, mass=7.3e-3, damping=0.05, stiffness=0.5),
               "PIC": dict(pos=32.39)}
     s = _summary([("baseline", "-", {}), ("RLS theta(0) and P(0)", "desired (estimator frozen)", frozen)])
-    claim, verdict, why = V.claim_set2(s)
+    _, verdict, why = V.claim_set2(s)
     assert verdict == V.FAILS
     assert "reverse of the paper's set-2 rows" in why and "qualitative picture" not in why
 
@@ -154,3 +154,10 @@ def test_bootstrap_is_seeded_and_centred_on_the_noise_free_fit():
     k = float(torso.stiffness[0, 0])
     sd = np.std(a["impedance"], ddof=1)
     assert sd > 0 and abs(np.mean(a["impedance"]) - k) < 4 * sd / np.sqrt(200)
+
+
+def test_a_quick_summary_gives_every_claim_a_verdict_and_marks_the_untested():
+    rows = V.verdicts(_summary([("baseline", "-", {})]))
+    assert len(rows) == len(V.CLAIMS)
+    assert all(isinstance(v, str) and v for _, v, _ in rows)
+    assert [v for _, v, _ in rows][-2:] == ["not tested", "not tested"]  # window study, K3 >= 1 grid

@@ -127,7 +127,8 @@ def run_variants(params, scenario):
                          final_pressure_kpa=float(m.final_pressure_kpa.mean())))
     _, m = simulate(params, scenario._replace(controller="pic_force"))
     m = _np(m)
-    rows.append(dict(variant="PIC with force tracking, F_ref = -33.1 N", status=STATUS_NAMES[int(m.status)],
+    f_ref = float(np.mean(params.controller.force_reference))
+    rows.append(dict(variant=f"PIC with force tracking, F_ref = {f_ref:g} N", status=STATUS_NAMES[int(m.status)],
                      position_final_error_pct=float(m.position_final_error_pct.mean()),
                      position_mpe=float(m.position_mpe.mean()),
                      final_force_n=float(m.final_force.mean()),

@@ -18,7 +18,8 @@ import numpy as np
 
 from jaxbrace import STATUS_NAMES, X_INDICES, simulate, torso_wrench, with_npic_gains
 
-from .paper import SGP, TABLE5 as PAPER_TABLE5
+from .paper import SGP
+from .paper import TABLE5 as PAPER_TABLE5
 
 WINDOW_EVERY_STEPS = 50
 LONG_HORIZON_STEPS = 10000  # 10 s at dt = 1 ms: long enough for the window mean to near its limit
@@ -97,6 +98,8 @@ def run_window_study(params, gain_sets, scenario, runs, quick=False, long_steps=
         npic_at_paper_pic_windows=at,
         pic_at_full_window=float(pic_mean[i_full]), pic_at_longest_window=float(pic_mean[-1]),
         max_abs_npic_minus_pic=float(np.max(np.abs(curves["NPIC set1"] - curves["PIC"]))),
+        pic_ring_spread_at_full_window=float(np.ptp(curves["PIC"][i_full])),
+        pic_at_move_window=float(np.interp(move_duration(trajs["PIC"]), t, pic_mean)),
         check_vs_table5=check,
     )
     return summary, rows
@@ -208,7 +211,7 @@ def run_table4_analyses(params, data, n_records=BOOTSTRAP_RECORDS, seed=BOOTSTRA
     cfg_noise = float(params.controller.force_noise_std)
     noise = cfg_noise if cfg_noise > 0 else BOOTSTRAP_NOISE_N
     source = ("the controller config's noise_std_n" if cfg_noise > 0 else
-              f"assumed: the controller config has noise_std_n = 0")
+              "assumed: the controller config has noise_std_n = 0")
     rows = []
     for r in range(3):
         x, xd, xdd, f = q[:, xi[r]], qd[:, xi[r]], qdd[:, xi[r]], data["fx"][:, r]

@@ -10,7 +10,7 @@ from jaxbrace import CONTACT_AREA_M2
 
 from . import reproduction_verdicts as V
 from .paper import IN_VIVO_STIFFNESS as IN_VIVO
-from .paper import SGP, TABLE4_EQ40_MEAN as PAPER_TABLE4
+from .paper import TABLE4_EQ40_MEAN as PAPER_TABLE4
 
 
 def _fmt(x, digits=3):
@@ -41,8 +41,8 @@ def _window_section(summary):
     w_lo, w_hi = w["window_for_paper_pic_s"]
     n_lo, n_hi = w["window_for_paper_npic_s"]
     longer = w["longest_window_s"] > w["full_window_s"]
-    text = (f"Table 5's means are over the whole record, and the paper does not say how long its record was. "
-            f"The mean over [0, T] of our error, against T (PIC and NPIC set 1, every ring"
+    text = ("Table 5's means are over the whole record, and the paper does not say how long its record was. "
+            "The mean over [0, T] of our error, against T (PIC and NPIC set 1, every ring"
             + (f"; windows to {w['longest_window_s']:g} s from a longer run of the same scenario" if longer else "")
             + f"; the {w['full_window_s']:g} s window equals Table 5 to {w['check_vs_table5']:.1e} percentage points): "
             f"PIC {V.fmt(w['pic_at_full_window'], 5)} % over our {w['full_window_s']:g} s"
@@ -50,7 +50,9 @@ def _window_section(summary):
                f"steady-state bound {V.fmt(summary['steady_state_bound_pct'], 5)} %)" if longer else "") + ". ")
     if w_lo is not None and w_hi is not None:
         text += (f"The paper's PIC rows ({V.fmt(lo)}-{V.fmt(hi)} %) are our PIC over a window of {w_lo:.2f}-{w_hi:.2f} s "
-                 f"(the move lasts {V.fmt(w['move_duration_s'])} s): a horizon effect can explain them. ")
+                 f"(the move lasts {V.fmt(w['move_duration_s'])} s; a window equal to the move gives "
+                 f"{V.fmt(w['pic_at_move_window'], 4)} %): a horizon effect can explain them if the paper's mean "
+                 "is taken over a shorter time than our record. ")
     if n_lo is not None and n_hi is not None:
         text += (f"The paper's NPIC rows ({V.fmt(nlo)}-{V.fmt(nhi)} %) would need a window of {n_lo:.2f}-{n_hi:.2f} s, "
                  f"and at every window NPIC set 1 and PIC differ by at most {V.fmt(w['max_abs_npic_minus_pic'], 2)} "
@@ -68,6 +70,9 @@ def _high_k3_section(summary):
     stable = [r for r in rows if r["status"] != "diverged"]
     good = [r for r in stable if r["position_mpe"] < V.POSITION_CRITERION_PCT]
     ref = hk["reference"]
+    a4 = summary.get("table4_analyses")
+    push = (summary["torso_stiffness_x"] * a4["move_m"] / CONTACT_AREA_M2 / 1e3
+            if a4 and summary.get("torso_stiffness_x") else None)
     nlo, nhi = V.paper_range("NPIC", "set1", 0)
     lines = ["## Gains with K3 >= 1: the only way found to the paper's NPIC position numbers", "",
              f"The tuning study (`results/tuning/REPORT.md`, section 3, 3 s runs) found position errors near the paper's "
@@ -86,11 +91,13 @@ def _high_k3_section(summary):
     if good:
         lines += ["", f"The cost: the stiffness estimate ends at {V.span([r['stiffness_final_n_per_m'] for r in good], 2)} "
                   f"N/m against K_d = {V.fmt(hk['desired_stiffness'])} N/m (errors "
-                  f"{V.span([r['stiffness_mpe'] for r in good], 2)} %), because a consistent estimator reports "
-                  "K^ = F/e (the column beside it) and a small e makes it large; the mass and damping errors are "
+                  f"{V.span([r['stiffness_mpe'] for r in good], 2)} %): a consistent estimator reports K^ = F/e "
+                  f"(here K^ / (F/e) at the end is {V.span([r['stiffness_final_n_per_m'] / r['force_over_error_n_per_m'] for r in good], 3)}, "
+                  "not settled in every run), and a small e makes it large; the mass and damping errors are "
                   f"{V.span([r['mass_mpe'] for r in good], 2)} % and {V.span([r['damping_mpe'] for r in good], 2)} %; "
                   f"the peak force over 6 cm^2 is {V.span([r['peak_pressure_kpa'] for r in good], 3)} kPa against PIC's "
-                  f"{V.fmt(ref['pic_peak_pressure_kpa'])} kPa, nearly the full push of the torso spring over the move. "
+                  f"{V.fmt(ref['pic_peak_pressure_kpa'])} kPa" + (f" (the torso spring's full push over the move, K_T x / 6 cm^2, is "
+                  f"{V.fmt(push)} kPa)" if push else "") + ". "
                   "These gains make the loop a position controller through the estimator; they are not the paper's "
                   f"gains, and their stiffness errors are {V.span([r['stiffness_mpe'] / V.IMPEDANCE_CRITERION_PCT for r in good], 2)} "
                   f"times the paper's {V.IMPEDANCE_CRITERION_PCT:g} % impedance criterion."]
@@ -101,8 +108,9 @@ def _table4_section(summary):
     t4 = summary["table4"]
     a = summary.get("table4_analyses")
     k_model = a["rows"][0]["model_k_n_per_m"] if a else IN_VIVO[0]
+    move = f"-{1e3 * a['move_m']:.0f} mm " if a else ""
     lines = ["## Table 4: stiffness of the analytical model (Section 4.2)", "",
-             "Procedure: the brace tracks the -12 mm cubic under IDC; the interaction wrench is rebuilt from the "
+             f"Procedure: the brace tracks the {move}cubic under IDC; the interaction wrench is rebuilt from the "
              "recorded motion and actuator forces with Eq. (40), F_e = J^T tau - M qdd - C qd - G, and F_x is "
              "fitted against the ring displacement. The paper took its actuator forces from the Simscape MB-FE "
              "model; here they come from our own closed loop on the analytical model.", ""]
@@ -114,10 +122,11 @@ def _table4_section(summary):
               "bookkeeping of Eq. (40) and the regression, not the brace dynamics or the torso stiffness, which is "
               "an input. Independent forces are in `results/mujoco/` (the MuJoCo twin).", "",
               f"Uncertainty: a parametric bootstrap over {a['n_records']} records with white force noise of "
-              f"{V.fmt(a['noise_std_n'])} N ({a['noise_source']}; seed {a['seed']} + ring index), each refitted; "
-              "mean +/- standard deviation of the slope, and its 2.5-97.5 % interval. The least-squares standard "
-              "error printed before treated the fit's residual as noise, but on a noise-free record that residual "
-              "is the omitted damping and inertia terms.", ""]
+              f"{V.fmt(a['noise_std_n'])} N ({a['noise_source']}; seed {a['seed']} + ring index), each refitted; the "
+              "table gives the fit of the noise-free record +/- the bootstrap standard deviation [2.5 %, 97.5 %]. "
+              f"The least-squares standard error of the slope ({V.span([r['stderr_n_per_m'] for r in t4], 2)} N/m, "
+              "`table4_vs_paper.csv`) treats the residual as noise, but on a noise-free record the residual is the "
+              "omitted damping and inertia terms.", ""]
     rows = []
     for r, t, p in zip(a["rows"], t4, PAPER_TABLE4):
         rows.append([r["ring"],
@@ -201,7 +210,7 @@ def write_report(path, summary, params, gain_sets, scenario):
         "Definition: mean over all time steps of |desired - actual| / |desired| x 100; for the position the "
         f"denominator is the {move_mm:.0f} mm move (x_d(0) = 0 makes the paper's literal formula undefined). The "
         f"paper normalises the same way: its design criterion is \"smaller than 4% (0.48mm)\" (Section 4.3), "
-        f"and 0.48 mm is 4 % of a 12 mm move, the paper's move and ours. 'final' is the error at the last step. Over what time the paper "
+        f"and 0.48 mm is 4 % of its 12 mm move (ours: {move_mm:.0f} mm). 'final' is the error at the last step. Over what time the paper "
         "averages is not stated: see 'The evaluation window'.",
         "",
     ]

@@ -12,9 +12,8 @@ synthetic summaries. A claim is tested on the baseline and on every sensitivity 
 
 from typing import NamedTuple
 
-import numpy as np
-
-from .paper import SGP, TABLE5 as PAPER_TABLE5
+from .paper import SGP
+from .paper import TABLE5 as PAPER_TABLE5
 
 HOLDS, FAILS = "holds", "does not hold"
 NO_DIFFERENCE = "no material difference"
@@ -67,7 +66,7 @@ def robustness_text(v: Verdict) -> str:
 
 
 def fmt(x, digits=3):
-    """digits significant digits; exponent below 1e-2 and from 1e5; no trailing zeros above 1."""
+    """digits significant digits; exponent below 1e-2 and from 1e5; whole numbers without decimals."""
     if x is None:
         return "-"
     x = float(x)
@@ -75,9 +74,9 @@ def fmt(x, digits=3):
         return f"{x:.{digits - 1}e}"
     if abs(x) < 1:
         return f"{x:.{digits}g}"
-    decimals = max(digits - len(str(int(abs(x)))), 0)
-    text = f"{x:.{decimals}f}"
-    return text.rstrip("0").rstrip(".") if "." in text else text
+    if x == round(x):
+        return f"{x:.0f}"
+    return f"{x:.{max(digits - len(str(int(abs(x)))), 0)}f}"
 
 
 def span(values, digits=3):
@@ -285,6 +284,8 @@ def claim_pic_window(summary):
     why = (f"the mean over [0, T] of our PIC error is {fmt(lo)} % at T = {t_lo:.2f} s and {fmt(hi)} % at T = "
            f"{t_hi:.2f} s (move {fmt(w['move_duration_s'])} s; {fmt(w['pic_at_full_window'], 4)} % over our {full:g} s, "
            f"{fmt(w['pic_at_longest_window'], 4)} % over {w['longest_window_s']:g} s). "
+           f"Our three rings agree to {fmt(w.get('pic_ring_spread_at_full_window', 0.0), 2)} percentage points, so each of "
+           "the paper's rows needs its own window. "
            f"At those windows NPIC set 1 gives {span(w['npic_at_paper_pic_windows'], 3)} %, within "
            f"{fmt(w['max_abs_npic_minus_pic'], 2)} percentage points of PIC at every window: a shorter window can "
            "explain the paper's PIC rows, not its NPIC-PIC gap. The move duration is also unstated and trades off "
@@ -307,11 +308,12 @@ def claim_npic_position(summary):
     k3s = sorted({r["k3"] for r in good})
     verdict = f"only with K3 >= {fmt(min(k3s), 3)}, at stiffness-estimate errors of {span([r['stiffness_mpe'] for r in good], 2)} %"
     ref = hk["reference"]
+    ratio = [r["stiffness_final_n_per_m"] / r["force_over_error_n_per_m"] for r in good]
     why = (f"{len(good)} of {len(rows)} grid points with K3 in {{{', '.join(fmt(k) for k in hk['k3_values'])}}} "
            f"({n_div} diverged) reach {span([r['position_mpe'] for r in good], 2)} % position error; the cost: K^ "
            f"ends at {span([r['stiffness_final_n_per_m'] for r in good], 2)} N/m (K_d "
-           f"{fmt(hk['desired_stiffness'])}), equal to F/e ({span([r['force_over_error_n_per_m'] for r in good], 2)} "
-           f"N/m), peak force / 6 cm^2 {span([r['peak_pressure_kpa'] for r in good], 3)} kPa (PIC "
+           f"{fmt(hk['desired_stiffness'])}; K^ / (F/e) at the end = {span(ratio, 3)}), peak force / 6 cm^2 "
+           f"{span([r['peak_pressure_kpa'] for r in good], 3)} kPa (PIC "
            f"{fmt(ref['pic_peak_pressure_kpa'])}). The gain set 1 cannot do it; see 'Gains with K3 >= 1'.")
     return claim, verdict, why
 
@@ -398,7 +400,16 @@ def sensitivity_reading(summary):
     if n_var:
         text += (". PIC's mean position error moves by more than 0.1 percentage point only in: "
                  + (", ".join(moved) + " (the time spent at small errors changes)" if moved else "none"))
-    text += (". The impedance errors are set by the estimator's start (theta(0), P(0)) and excitation; freezing it "
-             "at the desired values gives near-zero impedance errors by construction, which is the only way found "
-             "here to approach the paper's small stiffness and damping errors.")
+    stable = [(label, c, r[c]) for label, r in runs for c in ("PIC", "NPIC set1", "NPIC set2") if _stable(r.get(c))]
+    text += ". The impedance errors are set by the estimator's start (theta(0), P(0)) and excitation"
+    if n_var:
+        lo_d = min(stable, key=lambda x: x[2]["damping_mpe"])
+        lo_s = min(stable, key=lambda x: x[2]["stiffness_mpe"])
+        text += (f"; the smallest damping error in the table ({fmt(lo_d[2]['damping_mpe'])} %) is {lo_d[1]} in "
+                 f"'{lo_d[0]}', the smallest stiffness error ({fmt(lo_s[2]['stiffness_mpe'])} %) {lo_s[1]} in "
+                 f"'{lo_s[0]}'")
+        if "frozen" in lo_d[0] and "frozen" in lo_s[0]:
+            text += (": an estimator started at the desired values that cannot move has near-zero errors by "
+                     "construction, and that is the only run near the paper's small stiffness and damping errors")
+    text += "."
     return text
