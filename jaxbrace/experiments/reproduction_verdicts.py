@@ -57,7 +57,7 @@ def robustness_text(v: Verdict) -> str:
     if n_var == 0:
         text += "; baseline only (quick run: no sensitivity variants)"
     elif v.differs:
-        text += f"; the outcome differs from the first run's in {len(v.differs)} of {n_var}: {', '.join(v.differs)}"
+        text += f"; the outcome differs from the baseline's in {len(v.differs)} of {n_var}: {', '.join(v.differs)}"
     else:
         text += "; the same outcome in every variant"
     if v.untested:
@@ -314,7 +314,8 @@ def claim_npic_position(summary):
            f"ends at {span([r['stiffness_final_n_per_m'] for r in good], 2)} N/m (K_d "
            f"{fmt(hk['desired_stiffness'])}; K^ / (F/e) at the end = {span(ratio, 3)}), peak force / 6 cm^2 "
            f"{span([r['peak_pressure_kpa'] for r in good], 3)} kPa (PIC "
-           f"{fmt(ref['pic_peak_pressure_kpa'])}). The gain set 1 cannot do it; see 'Gains with K3 >= 1'.")
+           f"{fmt(ref['pic_peak_pressure_kpa'])}). Gain set 1 gives "
+           f"{fmt(dict(sensitivity_runs(summary))['baseline']['NPIC set1']['position_mpe'], 4)} %; see 'Gains with K3 >= 1'.")
     return claim, verdict, why
 
 
