@@ -85,18 +85,47 @@ from ._simulate import STATUS_DIVERGED as STATUS_DIVERGED
 from ._simulate import STATUS_LIMIT as STATUS_LIMIT
 from ._simulate import STATUS_NAMES as STATUS_NAMES
 from ._simulate import STATUS_OK as STATUS_OK
-from ._simulate import PAPER_DISPLACEMENT as PAPER_DISPLACEMENT
-from ._simulate import Reference as Reference
+from ._trajectory import PAPER_DISPLACEMENT as PAPER_DISPLACEMENT
+from ._trajectory import Reference as Reference
+from ._trajectory import make_reference as make_reference
 from ._simulate import Scenario as Scenario
-from ._simulate import make_reference as make_reference
 from ._simulate import SimParams as SimParams
 from ._simulate import Trajectory as Trajectory
 from ._simulate import simulate as simulate
-from ._simulate import ControllerState as ControllerState
-from ._simulate import controller_init as controller_init
-from ._simulate import controller_step as controller_step
-from ._simulate import make_policy as make_policy
 from ._simulate import simulate_trajectory as simulate_trajectory
+from ._control import Command as Command
+from ._control import Controller as Controller
+from ._control import ControllerModel as ControllerModel
+from ._control import ControllerState as ControllerState
+from ._control import controller_init as controller_init
+from ._control import controller_step as controller_step
+from ._simulate import ClosedLoopRun as ClosedLoopRun
+from ._simulate import control_init as control_init
+from ._simulate import control_period as control_period
+from ._simulate import make_controller as make_controller
+from ._simulate import perfect_model as perfect_model
+from ._simulate import run_closed_loop as run_closed_loop
+
+# The measurement boundary: sensors and plants
+from ._sensors import ChannelParams as ChannelParams
+from ._sensors import SensorLayout as SensorLayout
+from ._sensors import SensorParams as SensorParams
+from ._sensors import SensorState as SensorState
+from ._sensors import Signals as Signals
+from ._sensors import ideal_channel as ideal_channel
+from ._sensors import ideal_sensors as ideal_sensors
+from ._sensors import lowpass_alpha as lowpass_alpha
+from ._sensors import sense as sense
+from ._sensors import sensor_init as sensor_init
+from ._sensors import sensor_key as sensor_key
+from ._loading import Sensors as Sensors
+from ._loading import load_sensors as load_sensors
+from ._plants import FEPlant as FEPlant
+from ._plants import JaxPlant as JaxPlant
+from ._plants import MujocoPlant as MujocoPlant
+from ._plants import PlantState as PlantState
+from ._plants import jax_plant_init as jax_plant_init
+from ._plants import jax_plant_step as jax_plant_step
 
 # Simulation
 from ._integrate import INTEGRATORS as INTEGRATORS

@@ -27,7 +27,7 @@ DEFAULT_BRACE = CONFIG_DIR / "brace.toml"
 DEFAULT_TORSO = CONFIG_DIR / "torso.toml"
 DEFAULT_SCENARIO = CONFIG_DIR / "scenario.toml"
 # The files a `--config DIR` folder may hold (tuning.toml is read by `tuning`).
-CONFIG_NAMES = ("brace", "torso", "controller", "scenario", "tuning")
+CONFIG_NAMES = ("brace", "torso", "controller", "scenario", "sensors", "tuning")
 
 
 def config_paths(config_dir=None) -> dict:
@@ -291,7 +291,7 @@ def load_controller_dict(path=None):
     """Read and validate a controller config; returns a dict of numpy arrays and options."""
     path, data = _read_toml(DEFAULT_CONTROLLER if path is None else path)
     _check_sections(path, data, ["impedance", "idc", "npic", "gain_sets", "rls",
-                                 "force_tracking", "measurement"])
+                                 "force_tracking"])
     imp = _Reader(path, data, "impedance")
     out = dict(
         desired_mass=imp.array("mass_kg", (3,), positive=True),
@@ -327,9 +327,60 @@ def load_controller_dict(path=None):
     ft = _Reader(path, data, "force_tracking")
     out.update(force_reference=ft.array("reference_force_n", (3,)))
     ft.done()
-    meas = _Reader(path, data, "measurement")
-    out.update(noise_std=meas.number("noise_std_n", nonnegative=True),
-               filter_cutoff_hz=meas.number("filter_cutoff_hz", nonnegative=True))
-    seed = meas.number("seed", nonnegative=True)
-    meas.done()
-    return dict(path=path, params=out, gain_sets=gain_sets, acceleration_source=accel, seed=int(seed))
+    return dict(path=path, params=out, gain_sets=gain_sets, acceleration_source=accel)
+
+
+DEFAULT_SENSORS = CONFIG_DIR / "sensors.toml"
+SENSOR_CHANNELS = ("pose", "velocity", "wrench")
+# key -> (default, rule); per-coordinate keys take (6,) (every ring) or (3, 6) (per ring)
+_CHANNEL_ARRAYS = {"noise_std": "nonnegative", "bias": None, "quantum": "nonnegative",
+                   "saturation": "nonnegative"}
+
+
+def _per_coordinate(reader, key, rule):
+    """(18,) from a (6,) or (3, 6) array of the table (zeros when absent)."""
+    reader.used.add(key)
+    value = reader.table.get(key, [0.0] * 6)
+    shape = np.shape(np.asarray(value, dtype=object))
+    shape = (3, 6) if shape == (3, 6) else (6,)
+    arr = reader.array(key, shape, nonnegative=rule == "nonnegative", default=[0.0] * 6)
+    return np.broadcast_to(arr, (3, 6)).reshape(18).copy()
+
+
+def load_sensors_dict(path=None):
+    """Read and validate a sensors config; returns dict(path, seed, exact_state, channels)
+    with channels[name] = dict(noise_std, bias, quantum, saturation (18,) each,
+    latency (int), cutoff_hz, dropout)."""
+    path, data = _read_toml(DEFAULT_SENSORS if path is None else path)
+    _check_sections(path, data, ["sensors", *SENSOR_CHANNELS])
+    top = _Reader(path, data, "sensors")
+    seed = top.number("seed", nonnegative=True)
+    if seed != int(seed) or seed >= 2**32:
+        top.fail("seed", f"expected an integer in [0, 2^32), got {seed}")
+    top.used.add("exact_state")
+    exact = top.table.get("exact_state", True)
+    if not isinstance(exact, bool):
+        top.fail("exact_state", f"expected true or false, got {exact!r}")
+    top.done()
+    channels = {}
+    for name in SENSOR_CHANNELS:
+        if name not in data:
+            data = dict(data, **{name: {}})
+        ch = _Reader(path, data, name)
+        out = {key: _per_coordinate(ch, key, rule) for key, rule in _CHANNEL_ARRAYS.items()}
+        latency = ch.number("latency_periods", nonnegative=True, default=0.0)
+        if latency != int(latency):
+            ch.fail("latency_periods", f"expected a whole number of control periods, got {latency}")
+        out.update(latency=int(latency),
+                   cutoff_hz=ch.number("cutoff_hz", nonnegative=True, default=0.0),
+                   dropout=ch.number("dropout_probability", nonnegative=True, default=0.0))
+        if out["dropout"] >= 1.0:
+            ch.fail("dropout_probability", f"must be < 1 (every sample lost), got {out['dropout']}")
+        ch.done()
+        if exact and name != "wrench":
+            modelled = [k for k in ch.table if k in ch.used]
+            if modelled:
+                ch.fail(modelled[0], "set [sensors].exact_state = false to model the pose and "
+                                     "velocity sensors (with exact_state they pass the plant's values)")
+        channels[name] = out
+    return dict(path=path, seed=int(seed), exact_state=exact, channels=channels)

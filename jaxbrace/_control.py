@@ -11,13 +11,26 @@ M_d e_v'' + C_d e_v' + K_d e_v = F_in (Eq. 28 rearranged), with F_in = F_e^m for
 F_e^m - F_ref for force tracking and F_e^d of Eq. (39) for NPIC. Eq. (30) as printed
 writes -(F_ref - F_m), the opposite sign of Eq. (28)'s F_m, which would turn the
 compliance into positive force feedback; the consistent sign F_m - F_ref is used.
+
+The controller itself (`Controller`, `controller_init`, `controller_step`) sees only a
+measurement (`Signals`: pose, rate, wrench, from `jaxbrace._sensors`) and its own
+parameters, among them its own model of the brace (`ControllerModel`); no parameter of
+the plant reaches it. The same step serves the scan of `jb.simulate` and any external
+plant (`jaxbrace._plants`).
 """
 
+import dataclasses
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
-from ._rls import RLSParams
+from ._eom import DynamicsTerms, dynamics_terms
+from ._linalg import solve
+from ._rls import RLSParams, RLSState, rls_init, rls_update
+from ._sensors import Signals
+from ._trajectory import Reference, cubic_trajectory
+from ._types import Brace
 
 X_INDICES = (0, 6, 12)  # x coordinate of rings B, C, D in q
 
@@ -37,8 +50,6 @@ class ControllerParams(NamedTuple):
     idc_kd: jnp.ndarray  # (18,) 1/s
     force_reference: jnp.ndarray  # (3,) F_ref at the end of the move (N), force tracking only
     rls: RLSParams
-    force_noise_std: jnp.ndarray  # () N, white noise on the measured x forces
-    force_filter_alpha: jnp.ndarray  # () first-order low-pass coefficient in (0, 1]; 1 = off
 
 
 def with_npic_gains(params: ControllerParams, k) -> ControllerParams:
@@ -77,3 +88,135 @@ def idc_generalized_force(params: ControllerParams, mass, bias, q, qd, q_ref, qd
     """
     command = qdd_ref + params.idc_kd * (qd_ref - qd) + params.idc_kp * (q_ref - q)
     return mass @ command + bias + wrench_feedforward
+
+
+ACCELERATION_SOURCES = ("model", "difference")
+
+
+class ControllerModel(NamedTuple):
+    """The controller's own model of the plant, used by the IDC (Eq. 29) only.
+
+    It may differ from the plant (model mismatch): e.g. a brace without limb masses.
+    torso_mass is the torso inertia the IDC adds to its mass matrix; the measured wrench
+    then enters the feed-forward less that mass times the last acceleration estimate.
+    0 (the default) = torso mass unknown: the measured wrench is fed forward as it is.
+    """
+
+    brace: Brace  # M(q), C(q, qd) qd + G(q), J(q) of the IDC
+    torso_mass: jnp.ndarray  # (3, 6) kg, kg m^2, assumed torso mass per ring coordinate
+
+
+@dataclasses.dataclass(frozen=True)
+class Controller:
+    """A controller: array leaves (gains, own model, the commanded move) and static structure.
+
+    A pytree (`jax.tree_util.register_dataclass`): kind, dt and acceleration_source are
+    static, so plain Python `if` picks the control law under jit.
+    """
+
+    params: ControllerParams
+    model: ControllerModel
+    reference: Reference
+    kind: str = "npic"  # one of CONTROLLERS
+    dt: float = 1e-3  # control period (s)
+    acceleration_source: str = "model"  # e'' from the measured acceleration or a difference of e'
+
+    def __post_init__(self):
+        if self.kind not in CONTROLLERS:
+            raise ValueError(f"controller kind {self.kind!r} is not one of {CONTROLLERS}")
+        if self.acceleration_source not in ACCELERATION_SOURCES:
+            raise ValueError(f"acceleration_source {self.acceleration_source!r} is not one of "
+                             f"{ACCELERATION_SOURCES}")
+
+
+jax.tree_util.register_dataclass(Controller, data_fields=["params", "model", "reference"],
+                                 meta_fields=["kind", "dt", "acceleration_source"])
+
+
+class ControllerState(NamedTuple):
+    """Everything the controller remembers between periods (init/update pattern)."""
+
+    qd_prev: jnp.ndarray  # (18,) measured velocity of the previous period
+    e_dot_prev: jnp.ndarray  # (3,)
+    admittance: AdmittanceState
+    rls: RLSState
+
+
+class Command(NamedTuple):
+    """What one controller period sends to the actuators (tau) and what it computed on the way."""
+
+    tau: jnp.ndarray  # (18,) actuator forces (N), held over the period
+    terms: DynamicsTerms  # the controller model's M, C qd + G, J at the measured state
+    x_desired: jnp.ndarray  # (3,)
+    x_virtual: jnp.ndarray  # (3,)
+    force: jnp.ndarray  # (3,) measured x force (N)
+    theta_hat: jnp.ndarray  # (3, 3) RLS [M^, C^, K^] per ring
+
+
+def controller_init(ctrl: Controller, measurement: Signals) -> ControllerState:
+    """Controller state before period 0, from the first measurement (the brace at rest)."""
+    return ControllerState(
+        qd_prev=measurement.qd,
+        e_dot_prev=jnp.zeros(3),
+        admittance=AdmittanceState(jnp.zeros(3), jnp.zeros(3)),
+        rls=rls_init(ctrl.params.rls),
+    )
+
+
+def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Signals, k):
+    """One control period k from a measurement: returns (Command, ControllerState).
+
+    The measured acceleration is the mean of the previous period, (qd - qd_prev) / dt.
+     1. regressor phi = [e'', e', e] with e = x_d - x; e'' = x_d'' - that acceleration
+        ("model") or a backward difference of e' ("difference");
+     2. RLS update of [M^, C^, K^] per ring (every controller, so PIC's estimates exist too);
+     3. outer loop: admittance filter (Eq. 28) with F_m (PIC), F_m - F_ref (force tracking)
+        or F_e^d of Eq. (39) (NPIC) -> virtual pose x_v; IDC uses x_d directly;
+     4. inner loop: IDC (Eq. 29) on the controller's model -> F_tau -> tau = J^-T F_tau.
+    """
+    p, ref, dt = ctrl.params, ctrl.reference, ctrl.dt
+    q, qd, wrench = measurement
+    x_idx = jnp.asarray(X_INDICES)
+    t = k * dt
+    q_d, qd_d, qdd_d = cubic_trajectory(ref.displacement, ref.move_duration, t)
+    qdd_prev = (qd - cstate.qd_prev) / dt
+    force = wrench[x_idx]
+
+    # 1. regressor
+    e = q_d[x_idx] - q[x_idx]
+    e_dot = qd_d[x_idx] - qd[x_idx]
+    if ctrl.acceleration_source == "model":
+        e_ddot = qdd_d[x_idx] - qdd_prev[x_idx]
+    else:
+        e_ddot = (e_dot - cstate.e_dot_prev) / dt
+    phi = jnp.stack([e_ddot, e_dot, e], axis=-1)
+
+    # 2. impedance estimate
+    rls = rls_update(p.rls, cstate.rls, phi, force)
+
+    # 3. outer loop -> reference for the inner loop
+    q_ref, qd_ref, qdd_ref = q_d, qd_d, qdd_d
+    admittance = cstate.admittance
+    if ctrl.kind != "idc":
+        if ctrl.kind == "pic":
+            force_in = force
+        elif ctrl.kind == "pic_force":
+            shape = jnp.clip(t / ref.move_duration, 0.0, 1.0)
+            force_in = force - p.force_reference * (3 * shape**2 - 2 * shape**3)
+        else:  # npic
+            force_in = npic_desired_force(p, rls.theta, e, e_dot, e_ddot, force)
+        admittance, ev_ddot = admittance_step(p, cstate.admittance, force_in, dt)
+        q_ref = q_d.at[x_idx].add(-cstate.admittance.error)
+        qd_ref = qd_d.at[x_idx].add(-cstate.admittance.error_rate)
+        qdd_ref = qdd_d.at[x_idx].add(-ev_ddot)
+
+    # 4. inner loop on the controller's own model; a known torso mass joins the inertia and
+    # its (one period late) inertial force leaves the fed-forward measurement
+    terms = dynamics_terms(ctrl.model.brace, q, qd)
+    m_t = ctrl.model.torso_mass.reshape(-1)
+    f_tau = idc_generalized_force(p, terms.mass + jnp.diag(m_t), terms.bias, q, qd, q_ref, qd_ref,
+                                  qdd_ref, wrench - m_t * qdd_prev)
+    tau = solve(terms.jacobian.T, f_tau)
+    command = Command(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
+                      force=force, theta_hat=rls.theta)
+    return command, ControllerState(qd, e_dot, admittance, rls)

@@ -13,11 +13,14 @@ from ._config import (
     load_brace_arrays,
     load_controller_dict,
     load_scenario_dict,
+    load_sensors_dict,
     load_torso_arrays,
 )
 from ._control import ControllerParams
 from ._rls import RLSParams
-from ._simulate import Reference, Scenario, SimParams, make_reference
+from ._sensors import ChannelParams, SensorLayout, SensorParams, lowpass_alpha
+from ._simulate import Scenario, SimParams
+from ._trajectory import Reference, make_reference
 from ._kinematics import platform_condition_numbers
 from ._types import Brace, Torso
 
@@ -48,19 +51,34 @@ def load_torso(path=None) -> Torso:
     return Torso(**{k: jnp.asarray(v, dtype=jnp.float64) for k, v in arrays.items()})
 
 
-def _filter_alpha(cutoff_hz, dt):
-    """First-order low-pass coefficient for a cutoff (Hz) at sample time dt; 0 Hz = off (1.0)."""
-    if cutoff_hz <= 0:
-        return 1.0
-    tau = 1.0 / (2 * np.pi * cutoff_hz)
-    return dt / (dt + tau)
+class Sensors(NamedTuple):
+    """What `configs/sensors.toml` holds, read once."""
+
+    params: SensorParams  # array leaves (SimParams.sensors)
+    layout: SensorLayout  # static (Scenario.sensors)
+    seed: int  # SimParams.seed
+
+
+def load_sensors(path=None, dt=1e-3) -> Sensors:
+    """Sensor models from TOML (`None` is `configs/sensors.toml`); dt (s) sets the low-pass
+    coefficients from the cutoffs."""
+    cfg = load_sensors_dict(path)
+    f64 = partial(jnp.asarray, dtype=jnp.float64)
+    chans = {}
+    for name, c in cfg["channels"].items():
+        chans[name] = ChannelParams(
+            noise_std=f64(c["noise_std"]), bias=f64(c["bias"]), quantum=f64(c["quantum"]),
+            saturation=f64(np.where(c["saturation"] > 0, c["saturation"], np.inf)),
+            dropout=f64(c["dropout"]), filter_alpha=f64(lowpass_alpha(c["cutoff_hz"], dt)))
+    layout = SensorLayout(latency=tuple(cfg["channels"][n]["latency"] for n in ("pose", "velocity", "wrench")),
+                          exact_state=cfg["exact_state"])
+    return Sensors(SensorParams(**chans), layout, cfg["seed"])
 
 
 class ControllerOptions(NamedTuple):
     """The controller config's options that are not gains."""
 
     acceleration_source: str  # e'' in the regressor, "model" or "difference" (static: Scenario)
-    seed: int  # seed of the measurement noise (becomes SimParams.seed, an array leaf)
 
 
 class ControllerConfig(NamedTuple):
@@ -74,12 +92,12 @@ class ControllerConfig(NamedTuple):
 class Setup(NamedTuple):
     """The four configs of a run, each read once (`load_setup`)."""
 
-    params: SimParams  # data: brace, torso, controller, reference, seed
+    params: SimParams  # data: brace, torso, controller, reference, seed, sensors
     scenario: Scenario  # structure (static)
     controller: ControllerConfig  # the gain sets and options beside params.controller
 
 
-def _controller_config(cfg, dt) -> ControllerConfig:
+def _controller_config(cfg) -> ControllerConfig:
     p = cfg["params"]
     f64 = partial(jnp.asarray, dtype=jnp.float64)
     params = ControllerParams(
@@ -95,58 +113,62 @@ def _controller_config(cfg, dt) -> ControllerConfig:
             covariance0=f64(p["rls_covariance0"]),
             covariance_max_trace=f64(p["rls_covariance_max_trace"]),
         ),
-        force_noise_std=f64(p["noise_std"]),
-        force_filter_alpha=f64(_filter_alpha(p["filter_cutoff_hz"], dt)),
     )
-    options = ControllerOptions(acceleration_source=cfg["acceleration_source"], seed=cfg["seed"])
+    options = ControllerOptions(acceleration_source=cfg["acceleration_source"])
     return ControllerConfig(params, {k: f64(v) for k, v in cfg["gain_sets"].items()}, options)
 
 
-def load_controller(path=None, dt=1e-3) -> ControllerConfig:
+def load_controller(path=None) -> ControllerConfig:
     """Controller config from TOML (`None` is `configs/controller.toml`), the file read once.
 
-    Returns ControllerConfig(params, gain_sets, options). dt (s) sets the measurement
-    filter coefficient.
+    Returns ControllerConfig(params, gain_sets, options).
     """
-    return _controller_config(load_controller_dict(path), dt)
+    return _controller_config(load_controller_dict(path))
 
 
 def _reference(sc) -> Reference:
     return make_reference(sc["displacement"], sc["move_duration"])
 
 
-def _scenario(sc, controller, options: ControllerOptions, record_full) -> Scenario:
+def _scenario(sc, controller, options: ControllerOptions, layout: SensorLayout, record_full) -> Scenario:
     return Scenario(controller=controller, n_steps=sc["n_steps"], dt=sc["dt"],
                     integrator=sc["integrator"], acceleration_source=options.acceleration_source,
-                    record_full=record_full)
+                    record_full=record_full, sensors=layout)
 
 
 def load_scenario(path=None, controller="npic", controller_config: ControllerConfig | None = None,
-                  record_full=False) -> Scenario:
+                  sensors: Sensors | None = None, record_full=False) -> Scenario:
     """The static Scenario from `configs/scenario.toml`; the e'' source from controller_config
-    (`None`: the packaged controller config). The move is data: `load_params(...).reference`."""
+    and the sensor layout from sensors (`None`: the packaged configs). The move is data:
+    `load_params(...).reference`."""
     _, _, sc = load_scenario_dict(path)
-    cc = load_controller(None, sc["dt"]) if controller_config is None else controller_config
-    return _scenario(sc, controller, cc.options, record_full)
+    cc = load_controller(None) if controller_config is None else controller_config
+    sensors = load_sensors(None, sc["dt"]) if sensors is None else sensors
+    return _scenario(sc, controller, cc.options, sensors.layout, record_full)
 
 
-def _sim_params(brace, torso, cc: ControllerConfig, sc) -> SimParams:
-    return SimParams(brace, torso, cc.params, _reference(sc), jnp.asarray(cc.options.seed, dtype=jnp.uint32))
+def _sim_params(brace, torso, cc: ControllerConfig, sensors: Sensors, sc) -> SimParams:
+    return SimParams(brace, torso, cc.params, _reference(sc), jnp.asarray(sensors.seed, dtype=jnp.uint32),
+                     sensors.params)
 
 
-def load_params(brace_path=None, torso_path=None, controller_path=None, scenario_path=None) -> SimParams:
-    """SimParams (brace, torso, controller, reference, seed) from the four configs, each read
-    once; None = the packaged default. dt for the filter coefficient is the scenario's."""
+def load_params(brace_path=None, torso_path=None, controller_path=None, scenario_path=None,
+                sensors_path=None) -> SimParams:
+    """SimParams (brace, torso, controller, reference, seed, sensors) from the five configs,
+    each read once; None = the packaged default. The scenario's dt sets the low-pass
+    coefficients. The controller's model is left None (perfect brace model)."""
     _, _, sc = load_scenario_dict(scenario_path)
-    cc = load_controller(controller_path, sc["dt"])
-    return _sim_params(load_config(brace_path), load_torso(torso_path), cc, sc)
+    cc = load_controller(controller_path)
+    return _sim_params(load_config(brace_path), load_torso(torso_path), cc,
+                       load_sensors(sensors_path, sc["dt"]), sc)
 
 
 def load_setup(config_dir=None, controller="npic", record_full=False) -> Setup:
     """Setup(params, scenario, controller config) from a `--config` folder (`jb.config_paths`;
-    None = the packaged configs), each of brace, torso, controller, scenario read once."""
+    None = the packaged configs), each of brace, torso, controller, scenario, sensors read once."""
     paths = config_paths(config_dir)
     _, _, sc = load_scenario_dict(paths["scenario"])
-    cc = load_controller(paths["controller"], sc["dt"])
-    params = _sim_params(load_config(paths["brace"]), load_torso(paths["torso"]), cc, sc)
-    return Setup(params, _scenario(sc, controller, cc.options, record_full), cc)
+    cc = load_controller(paths["controller"])
+    sensors = load_sensors(paths["sensors"], sc["dt"])
+    params = _sim_params(load_config(paths["brace"]), load_torso(paths["torso"]), cc, sensors, sc)
+    return Setup(params, _scenario(sc, controller, cc.options, sensors.layout, record_full), cc)

@@ -1,25 +1,23 @@
-"""The closed-loop rollout: brace + torso under IDC / PIC / PIC-force / NPIC with RLS.
+"""The closed-loop rollout: plant -> sensors -> controller -> actuators -> plant, one `lax.scan`.
 
-`simulate(params, scenario)` is one jit-compiled `lax.scan` over time; the controller
-itself is `controller_init` / `controller_step` (also as `make_policy` for an external
-plant such as the MuJoCo twin). Every gain,
-impedance, torso and brace parameter, the move (`params.reference`) and the noise seed
-live in `params` as array leaves, so the same compiled function serves any of them and
-can be `jax.grad`-ed and `jax.vmap`-ed; `scenario` holds only the structure (controller
-kind, horizon, dt, integrator, flags) and is static.
+`simulate(params, scenario)` runs the JAX plant (brace + analytic torso, `_plants`), the
+sensor models (`_sensors`) and the controller (`_control.controller_step`, the same step
+that drives the MuJoCo plants in `_plants.run_closed_loop`). Every gain, impedance, torso,
+brace and sensor parameter, the move (`params.reference`) and the noise seed live in
+`params` as array leaves, so the same compiled function serves any of them and can be
+`jax.grad`-ed and `jax.vmap`-ed; `scenario` holds only the structure (controller kind,
+horizon, dt, integrator, sensor latencies, flags) and is static.
+
+The controller's model of the brace is `params.model` (a `ControllerModel`); None is the
+perfect-model default: the controller's IDC model is the plant's brace, torso mass
+unknown to it. Only then, and with exact pose and velocity sensors, does the plant reuse
+the controller's M, C qd + G, J (the same numbers at the same state) instead of
+evaluating them again.
 
 Order of one control period k (zero-order hold of the actuator forces over dt):
- 1. measure the torso wrench at (q, qd); its inertial part M_T qdd uses the mean
-    acceleration of the previous period, (qd - qd_prev) / dt, which for semi-implicit
-    Euler is exactly the plant's (a sampled force sensor sees it with that delay; it
-    avoids an algebraic loop). Optional noise and low-pass filter;
- 2. regressor phi = [e'', e', e] with e = x_d - x; e'' = x_d'' - that acceleration
-    ("model") or a backward difference of e' ("difference");
- 3. RLS update of [M^, C^, K^] per ring (all controllers, so PIC's estimates exist too);
- 4. outer loop: admittance filter (Eq. 28) with F_m (PIC), F_m - F_ref (force tracking)
-    or F_e^d of Eq. (39) (NPIC) -> virtual pose x_v; IDC uses x_d directly;
- 5. inner loop: IDC (Eq. 29) -> F_tau -> tau = J^-T F_tau;
- 6. plant step (semi-implicit Euler or RK4), then status bookkeeping.
+ 1. the plant's truth at step k: q, qd and the interaction wrench (for the analytic torso
+    with the mean acceleration of the previous period, what a sampled force sensor sees);
+ 2. sensors -> measurement; 3. controller -> tau; 4. plant step; status bookkeeping.
 
 Status per trajectory: STATUS_OK, STATUS_LIMIT (an actuator force or stroke limit was
 exceeded at some step; the run continues) or STATUS_DIVERGED (non-finite or absurd
@@ -32,23 +30,23 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._control import (
+    ACCELERATION_SOURCES,
     CONTROLLERS,
     X_INDICES,
-    AdmittanceState,
+    Controller,
+    ControllerModel,
     ControllerParams,
-    admittance_step,
-    idc_generalized_force,
-    npic_desired_force,
+    ControllerState,
+    controller_init,
+    controller_step,
 )
-from ._eom import DynamicsTerms, dynamics_terms, forward_dynamics_from_terms
-from ._integrate import step as plant_step
 from ._kinematics import leg_lengths
-from ._linalg import solve
-from ._rls import RLSState, rls_init, rls_update
-from ._torso import torso_wrench
-from ._trajectory import cubic_trajectory
+from ._plants import PlantState, jax_plant_init, jax_plant_step
+from ._sensors import SensorLayout, SensorParams, SensorState, Signals, sense, sensor_init, sensor_key
+from ._trajectory import Reference, check_reference
 from ._types import Brace, State, Torso
 
 STATUS_OK = 0
@@ -60,39 +58,21 @@ STATUS_NAMES = {STATUS_OK: "ok", STATUS_LIMIT: "limit hit", STATUS_DIVERGED: "di
 _MAX_TRANSLATION = 0.2  # m
 _MAX_ROTATION = 1.0  # rad
 
-ACCELERATION_SOURCES = ("model", "difference")
-
-
-class Reference(NamedTuple):
-    """The commanded move, as array leaves (a new move does not recompile)."""
-
-    displacement: jnp.ndarray  # (18,) final desired pose of the rest-to-rest cubic (m, rad)
-    move_duration: jnp.ndarray  # () duration of the cubic (s); held afterwards
-    initial_offset: jnp.ndarray  # (18,) the run starts at rest at q = offset (m, rad)
-
-
-PAPER_DISPLACEMENT = (-0.012, 0.0, 0.0, 0.0, 0.0, 0.0) * 3  # every ring -12 mm in x
-
-
-def make_reference(displacement=PAPER_DISPLACEMENT, move_duration=2.0, initial_offset=None) -> Reference:
-    """A Reference from numbers: displacement (18,), move_duration (s), initial_offset (18,) or None (home)."""
-    f64 = lambda x: jnp.asarray(x, dtype=jnp.float64)
-    offset = jnp.zeros(18) if initial_offset is None else f64(initial_offset)
-    return Reference(f64(displacement), f64(move_duration), offset)
-
 
 class SimParams(NamedTuple):
     """Everything a run depends on that is data (array leaves only)."""
 
-    brace: Brace
-    torso: Torso
-    controller: ControllerParams
-    reference: Reference
-    seed: jnp.ndarray  # () uint32, seed of the measurement noise (folded with the period k)
+    brace: Brace  # the plant's brace
+    torso: Torso  # the plant's torso
+    controller: ControllerParams  # gains, desired impedance, RLS
+    reference: Reference  # the commanded move
+    seed: jnp.ndarray  # () uint32, seed of the sensor noise and dropout (folded with k)
+    sensors: SensorParams  # sensor models between plant and controller
+    model: ControllerModel | None = None  # the controller's own model; None = perfect (see above)
 
 
 class Scenario(NamedTuple):
-    """Static structure of a run (hashable: Python scalars and strings only)."""
+    """Static structure of a run (hashable: Python scalars, strings and tuples only)."""
 
     controller: str = "npic"  # one of CONTROLLERS
     n_steps: int = 4000
@@ -101,31 +81,13 @@ class Scenario(NamedTuple):
     acceleration_source: str = "model"
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
     remat: bool = False  # jax.checkpoint each period: reverse-mode memory of one carry per step
-
-
-class ControllerState(NamedTuple):
-    """Everything the controller remembers between periods (init/update pattern)."""
-
-    qd_prev: jnp.ndarray  # (18,) measured velocity of the previous period
-    e_dot_prev: jnp.ndarray  # (3,)
-    force_filtered: jnp.ndarray  # (18,) measured torso wrench after the low-pass filter
-    admittance: AdmittanceState
-    rls: RLSState
-
-
-class ControlInfo(NamedTuple):
-    """What one controller period computed, for records and for the plant to reuse."""
-
-    tau: jnp.ndarray  # (18,) actuator forces (N)
-    terms: DynamicsTerms  # M, C qd + G, J at the measured state
-    x_desired: jnp.ndarray  # (3,)
-    x_virtual: jnp.ndarray  # (3,)
-    force: jnp.ndarray  # (3,) measured x force
-    theta_hat: jnp.ndarray  # (3, 3)
+    sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
 
 
 class LoopState(NamedTuple):
-    mech: State
+    plant: PlantState
+    truth: Signals  # the plant's signals at the current step
+    sensors: SensorState
     controller: ControllerState
     status: jnp.ndarray  # () int
 
@@ -134,7 +96,7 @@ class Trajectory(NamedTuple):
     """Per-step records, each with a leading time axis (n_steps,)."""
 
     t: jnp.ndarray
-    x: jnp.ndarray  # (n, 3) ring x positions (m)
+    x: jnp.ndarray  # (n, 3) ring x positions (m), the plant's
     x_desired: jnp.ndarray  # (n, 3)
     x_virtual: jnp.ndarray  # (n, 3)
     force: jnp.ndarray  # (n, 3) measured x force (N), brace on torso
@@ -153,146 +115,76 @@ def _check_scenario(scenario: Scenario):
                          f"is not one of {ACCELERATION_SOURCES}")
     if not (scenario.n_steps > 0 and scenario.dt > 0):
         raise ValueError("scenario: n_steps and dt must be positive")
+    lat = scenario.sensors.latency
+    if len(lat) != 3 or not all(isinstance(n, int) and n >= 0 for n in lat):
+        raise ValueError(f"scenario.sensors.latency: expected 3 integers >= 0, got {lat!r}")
 
 
-def _check_reference(reference: Reference):
-    """Shapes only (values are traced): displacement and initial_offset (18,), move_duration ()."""
-    shapes = tuple(jnp.shape(x) for x in reference)
-    if shapes != ((18,), (), (18,)):
-        raise ValueError(f"params.reference: expected shapes displacement (18,), move_duration (), "
-                         f"initial_offset (18,); got {shapes}")
+def perfect_model(brace: Brace) -> ControllerModel:
+    """The controller's model when it knows the brace exactly and not the torso mass."""
+    return ControllerModel(brace=brace, torso_mass=jnp.zeros((3, 6)))
 
 
-def controller_init(params: SimParams, scenario: Scenario) -> ControllerState:
-    """Controller state at t = 0, the brace at rest at its start pose."""
-    zeros18 = jnp.zeros(18)
-    q0 = params.reference.initial_offset
-    return ControllerState(
-        qd_prev=zeros18,
-        e_dot_prev=jnp.zeros(3),
-        force_filtered=torso_wrench(params.torso, q0, zeros18, zeros18),
-        admittance=AdmittanceState(jnp.zeros(3), jnp.zeros(3)),
-        rls=rls_init(params.controller.rls),
-    )
+def make_controller(params: SimParams, scenario: Scenario) -> Controller:
+    """The Controller of a run: params.controller, params.model (None: `perfect_model` of the
+    plant's brace), params.reference, and the scenario's kind, dt and e'' source."""
+    model = perfect_model(params.brace) if params.model is None else params.model
+    return Controller(params.controller, model, params.reference, kind=scenario.controller,
+                      dt=scenario.dt, acceleration_source=scenario.acceleration_source)
 
 
-def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerState, q, qd, k):
-    """One control period k from the measured state (q, qd): returns (ControlInfo, ControllerState).
-
-    The measured torso wrench is the torso model at (q, qd) with the acceleration of the
-    previous period, (qd - qd_prev) / dt (what a sampled force sensor sees; it avoids an
-    algebraic loop through the torso mass). This is all the controller knows of the
-    plant, so the same function drives our model or the MuJoCo twin.
-    """
-    brace, torso, ctrl, ref, seed = params
-    x_idx = jnp.asarray(X_INDICES)
-    dt = scenario.dt
-    t = k * dt
-    q_d, qd_d, qdd_d = cubic_trajectory(ref.displacement, ref.move_duration, t)
-    qdd_prev = (qd - cstate.qd_prev) / dt
-
-    # 1. measured wrench. Noise on the x forces only, the impedance loop's input (noise of
-    # that size on the torque channels, fed forward by the IDC against its weak
-    # rotational gains, makes the rotations random-walk away).
-    wrench = torso_wrench(torso, q, qd, qdd_prev)
-    noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * jax.random.normal(
-        jax.random.fold_in(jax.random.PRNGKey(seed), k), (3,)))
-    filtered = cstate.force_filtered + ctrl.force_filter_alpha * (wrench + noise - cstate.force_filtered)
-    force = filtered[x_idx]
-
-    # 2. regressor
-    e = q_d[x_idx] - q[x_idx]
-    e_dot = qd_d[x_idx] - qd[x_idx]
-    if scenario.acceleration_source == "model":
-        e_ddot = qdd_d[x_idx] - qdd_prev[x_idx]
-    else:
-        e_ddot = (e_dot - cstate.e_dot_prev) / dt
-    phi = jnp.stack([e_ddot, e_dot, e], axis=-1)
-
-    # 3. impedance estimate
-    rls = rls_update(ctrl.rls, cstate.rls, phi, force)
-
-    # 4. outer loop -> reference for the inner loop
-    q_ref, qd_ref, qdd_ref = q_d, qd_d, qdd_d
-    admittance = cstate.admittance
-    if scenario.controller != "idc":
-        if scenario.controller == "pic":
-            force_in = force
-        elif scenario.controller == "pic_force":
-            shape = jnp.clip(t / ref.move_duration, 0.0, 1.0)
-            force_in = force - ctrl.force_reference * (3 * shape**2 - 2 * shape**3)
-        else:  # npic
-            force_in = npic_desired_force(ctrl, rls.theta, e, e_dot, e_ddot, force)
-        admittance, ev_ddot = admittance_step(ctrl, cstate.admittance, force_in, dt)
-        q_ref = q_d.at[x_idx].add(-cstate.admittance.error)
-        qd_ref = qd_d.at[x_idx].add(-cstate.admittance.error_rate)
-        qdd_ref = qdd_d.at[x_idx].add(-ev_ddot)
-
-    # 5. inner loop
-    terms = dynamics_terms(brace, q, qd)
-    f_tau = idc_generalized_force(ctrl, terms.mass, terms.bias, q, qd, q_ref, qd_ref, qdd_ref, filtered)
-    tau = solve(terms.jacobian.T, f_tau)
-    info = ControlInfo(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
-                       force=force, theta_hat=rls.theta)
-    return info, ControllerState(qd, e_dot, filtered, admittance, rls)
+def control_period(ctrl: Controller, sensors: SensorParams, layout: SensorLayout, seed,
+                   sstate: SensorState, cstate: ControllerState, truth: Signals, k):
+    """Sensors then controller for period k: returns (Command, measurement, SensorState,
+    ControllerState). The one code path of `simulate` and of `run_closed_loop`."""
+    measurement, sstate = sense(sensors, layout, sstate, truth, sensor_key(seed, k))
+    command, cstate = controller_step(ctrl, cstate, measurement, k)
+    return command, measurement, sstate, cstate
 
 
-def make_policy(params: SimParams, scenario: Scenario):
-    """The controller as a stateful policy for an external plant (e.g. the MuJoCo twin).
-
-    Returns (initial controller state, policy) with
-    policy(q, qd, t, state) -> (tau (18,), state), jit-compiled; t (s) is a multiple of dt.
-    """
-    _check_scenario(scenario)
-    _check_reference(params.reference)
-
-    @jax.jit
-    def policy(q, qd, t, cstate):
-        k = jnp.round(t / scenario.dt).astype(jnp.int32)
-        info, cstate = controller_step(params, scenario, cstate, q, qd, k)
-        return info.tau, cstate
-
-    return controller_init(params, scenario), policy
+def control_init(ctrl: Controller, layout: SensorLayout, truth0: Signals):
+    """(SensorState, ControllerState) before period 0, the brace at rest at `truth0`."""
+    sstate = sensor_init(layout, truth0)
+    return sstate, controller_init(ctrl, sstate.filtered)  # what the sensors last gave
 
 
-def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
-    brace, torso = params.brace, params.torso
-    dt = scenario.dt
-    q, qd = carry.mech
-    info, cstate = controller_step(params, scenario, carry.controller, q, qd, k)
-    tau = info.tau
-
-    # 6. plant
-    if scenario.integrator == "semi_implicit_euler":
-        qdd = forward_dynamics_from_terms(info.terms, torso, q, qd, tau)
-        qd_new = qd + dt * qdd
-        mech_new = State(q + dt * qd_new, qd_new)
-    else:
-        mech_new = plant_step(brace, torso, carry.mech, tau, dt, scenario.integrator)
-        qdd = (mech_new.qd - qd) / dt
-
+def _status(brace, q, tau, mech_new, status_prev):
     finite = jnp.all(jnp.isfinite(mech_new.q)) & jnp.all(jnp.isfinite(mech_new.qd))
     q_rings = jnp.where(finite, mech_new.q, 0.0).reshape(3, 6)
     sane = (jnp.max(jnp.abs(q_rings[:, :3])) < _MAX_TRANSLATION) & (
         jnp.max(jnp.abs(q_rings[:, 3:])) < _MAX_ROTATION)
-    diverged = ~(finite & sane) | (carry.status == STATUS_DIVERGED)
+    diverged = ~(finite & sane) | (status_prev == STATUS_DIVERGED)
     stroke = jnp.max(jnp.abs(leg_lengths(brace, q) - brace.home_lengths))
     tau_abs = jnp.max(jnp.abs(tau))
     over_limit = (stroke > jnp.min(brace.stroke)) | (tau_abs > jnp.min(brace.max_force))
     status = jnp.where(diverged, STATUS_DIVERGED,
-                       jnp.maximum(carry.status, jnp.where(over_limit, STATUS_LIMIT, STATUS_OK)))
+                       jnp.maximum(status_prev, jnp.where(over_limit, STATUS_LIMIT, STATUS_OK)))
+    return diverged, status, stroke, tau_abs
+
+
+def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
+    ctrl = make_controller(params, scenario)
+    q, qd = carry.plant.mech
+    command, _, sstate, cstate = control_period(ctrl, params.sensors, scenario.sensors, params.seed,
+                                                carry.sensors, carry.controller, carry.truth, k)
+    tau = command.tau
+    # same brace, same state: the controller's terms are the plant's
+    shared = params.model is None and scenario.sensors.exact_state
+    pstate, truth, qdd = jax_plant_step(params.brace, params.torso, carry.plant, tau, scenario.dt,
+                                        scenario.integrator, command.terms if shared else None)
+    diverged, status, stroke, tau_abs = _status(params.brace, q, tau, pstate.mech, carry.status)
 
     def keep(new, old):  # freeze everything once diverged
         return jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new, old)
 
-    new_carry = keep(LoopState(mech_new, cstate, status), carry)._replace(status=status)
+    new_carry = keep(LoopState(pstate, truth, sstate, cstate, status), carry)._replace(status=status)
     record = Trajectory(
-        t=k * dt,
+        t=k * scenario.dt,
         x=q[jnp.asarray(X_INDICES)],
-        x_desired=info.x_desired,
-        x_virtual=info.x_virtual,
-        force=info.force,
-        theta_hat=info.theta_hat,
+        x_desired=command.x_desired,
+        x_virtual=command.x_virtual,
+        force=command.force,
+        theta_hat=command.theta_hat,
         tau_abs_max=tau_abs,
         stroke_abs_max=stroke,
         status=status,
@@ -302,15 +194,16 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
 
 
 def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
-    q0 = params.reference.initial_offset
-    return LoopState(State(q0, jnp.zeros(18)), controller_init(params, scenario), jnp.asarray(STATUS_OK))
+    pstate, truth = jax_plant_init(params.torso, State(params.reference.initial_offset, jnp.zeros(18)))
+    sstate, cstate = control_init(make_controller(params, scenario), scenario.sensors, truth)
+    return LoopState(pstate, truth, sstate, cstate, jnp.asarray(STATUS_OK))
 
 
 @partial(jax.jit, static_argnames=("scenario",))
 def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
     _check_scenario(scenario)
-    _check_reference(params.reference)
+    check_reference(params.reference)
 
     def body(carry, k):
         return _period(params, scenario, carry, k)
@@ -331,3 +224,58 @@ def simulate(params: SimParams, scenario: Scenario):
     traj = simulate_trajectory(params, scenario)
     disp_x = params.reference.displacement[jnp.asarray(X_INDICES)]
     return traj, compute_metrics(traj, params.controller, disp_x)
+
+
+_control_period_jit = jax.jit(control_period, static_argnums=(2,))
+_control_init_jit = jax.jit(control_init, static_argnums=(1,))
+_status_jit = jax.jit(_status)
+
+
+class ClosedLoopRun(NamedTuple):
+    """`run_closed_loop`'s result: the records of `simulate` and the plant's own."""
+
+    trajectory: Trajectory  # full = (q, qd, measured wrench, tau), each (n, 18)
+    extras: dict  # name -> (n, ...) arrays from plant.extras (e.g. the FE pads), else {}
+
+
+def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: SensorParams,
+                    layout: SensorLayout = SensorLayout(), seed=0) -> ClosedLoopRun:
+    """The closed loop around any plant (`jaxbrace._plants`), one period after another.
+
+    Runs the very `control_period` (sensors, then `controller_step`) that the scan of
+    `simulate` runs; only the plant differs. The plant's dt must equal controller.dt.
+    A plant that raises FloatingPointError, or a non-finite or absurd state, ends the run
+    with STATUS_DIVERGED (the remaining records repeat the last state).
+    """
+    if abs(plant.dt - controller.dt) > 1e-15:
+        raise ValueError(f"plant dt {plant.dt} differs from the controller's dt {controller.dt}")
+    seed = jnp.asarray(seed, dtype=jnp.uint32)
+    state, truth = plant.init()
+    sstate, cstate = _control_init_jit(controller, layout, truth)
+    status = jnp.asarray(STATUS_OK)
+    rows, extras = [], []
+    for k in range(n_steps):
+        command, _, sstate, cstate = _control_period_jit(controller, sensors, layout, seed, sstate,
+                                                         cstate, truth, k)
+        tau = np.asarray(command.tau)
+        q = truth.q
+        extras.append(plant.extras(state) if hasattr(plant, "extras") else {})
+        try:
+            new_state, new_truth = plant.step(state, tau)
+            mech_new = State(new_truth.q, new_truth.qd)
+        except FloatingPointError:
+            new_state, new_truth, mech_new = state, truth, State(jnp.full(18, jnp.nan), truth.qd)
+        _, status, stroke, tau_abs = _status_jit(plant.brace, q, tau, mech_new, status)
+        rows.append(Trajectory(
+            t=k * controller.dt, x=np.asarray(q)[list(X_INDICES)], x_desired=command.x_desired,
+            x_virtual=command.x_virtual, force=command.force, theta_hat=command.theta_hat,
+            tau_abs_max=tau_abs, stroke_abs_max=stroke, status=status,
+            full=(np.asarray(q), np.asarray(truth.qd), np.asarray(truth.wrench), tau)))
+        if int(status) == STATUS_DIVERGED:
+            rows += [rows[-1]._replace(t=j * controller.dt) for j in range(k + 1, n_steps)]
+            extras += [extras[-1]] * (n_steps - k - 1)
+            break
+        state, truth = new_state, new_truth
+    traj = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *rows)
+    ex = {name: np.stack([e[name] for e in extras]) for name in (extras[0] if extras else {})}
+    return ClosedLoopRun(traj, ex)

@@ -121,13 +121,18 @@ def test_bad_scenario_is_rejected(params):
 def test_measurement_noise_and_filter(params):
     """Noise is reproducible from the seed; the low-pass filter removes most of it."""
     scenario = BASE._replace(controller="pic")
-    noisy_ctrl = params.controller._replace(force_noise_std=jnp.asarray(2.0))
-    noisy, m_noisy = jb.simulate(params._replace(controller=noisy_ctrl), scenario)
-    again, _ = jb.simulate(params._replace(controller=noisy_ctrl), scenario)
+    # noise on the x forces only, as a force sensor whose torque channels are not used
+    std = jnp.zeros(18).at[jnp.asarray(jb.X_INDICES)].set(2.0)
+
+    def with_wrench(**kw):
+        return params._replace(sensors=params.sensors._replace(wrench=params.sensors.wrench._replace(**kw)))
+
+    noisy, m_noisy = jb.simulate(with_wrench(noise_std=std), scenario)
+    again, _ = jb.simulate(with_wrench(noise_std=std), scenario)
     np.testing.assert_array_equal(noisy.force, again.force)
     clean, m_clean = jb.simulate(params, scenario)
-    alpha = jnp.asarray(jb._loading._filter_alpha(20.0, scenario.dt))  # 20 Hz cutoff
-    filtered, _ = jb.simulate(params._replace(controller=noisy_ctrl._replace(force_filter_alpha=alpha)), scenario)
+    alpha = jnp.asarray(jb.lowpass_alpha(20.0, scenario.dt))  # 20 Hz cutoff
+    filtered, _ = jb.simulate(with_wrench(noise_std=std, filter_alpha=alpha), scenario)
     raw_noise = np.std(np.asarray(noisy.force - clean.force))
     filtered_noise = np.std(np.asarray(filtered.force - clean.force))
     assert raw_noise > 1.0 and filtered_noise < 0.5 * raw_noise

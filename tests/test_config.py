@@ -5,7 +5,7 @@ import re
 import pytest
 
 import jaxbrace as jb
-from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_TORSO
+from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_SENSORS, DEFAULT_TORSO
 
 BRACE_TEXT = DEFAULT_BRACE.read_text()
 TORSO_TEXT = DEFAULT_TORSO.read_text()
@@ -100,12 +100,28 @@ CONTROLLER_CASES = [
     ("unknown section", lambda t: t + "\n[fic]\ngain = 1\n", "[fic]", "unknown section"),
 ]
 
+SENSORS_TEXT = DEFAULT_SENSORS.read_text()
+SENSORS_CASES = [
+    ("negative noise", lambda t: _sub(t, "noise_std = [0.0,", "noise_std = [-1.0,"), "[wrench].noise_std", ">= 0"),
+    ("wrong shape", lambda t: _sub(t, "bias = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]", "bias = [0.0, 0.0]"),
+     "[wrench].bias", "shape"),
+    ("fractional latency", lambda t: _sub(t, "latency_periods = 0 ", "latency_periods = 1.5 "),
+     "[wrench].latency_periods", "whole number"),
+    ("certain dropout", lambda t: _sub(t, "dropout_probability = 0.0", "dropout_probability = 1.0"),
+     "[wrench].dropout_probability", "< 1"),
+    ("pose model with exact state", lambda t: _sub(t, "[velocity]            #", "[velocity]\nnoise_std = [1e-4, 0, 0, 0, 0, 0]\n#"),
+     "[velocity].noise_std", "exact_state = false"),
+    ("unknown key", lambda t: _sub(t, "[wrench]  ", "[wrench]\ngain = 2.0\n  "), "[wrench].gain", "unknown key"),
+    ("bad seed", lambda t: _sub(t, "seed = 0 ", "seed = 0.5 "), "[sensors].seed", "integer"),
+]
+
 # (loader, default text, case) for every malformed file
 ALL_CASES = (
     [(jb.load_config, BRACE_TEXT, c) for c in BRACE_CASES]
     + [(jb.load_torso, TORSO_TEXT, c) for c in TORSO_CASES]
     + [(jb.load_scenario_dict, SCENARIO_TEXT, c) for c in SCENARIO_CASES]
     + [(jb.load_controller, CONTROLLER_TEXT, c) for c in CONTROLLER_CASES]
+    + [(jb.load_sensors, SENSORS_TEXT, c) for c in SENSORS_CASES]
 )
 
 
@@ -136,3 +152,14 @@ def test_default_configs_load():
     assert float(torso.stiffness[0, 0]) == 2758.34
     _, _, scenario = jb.load_scenario_dict()
     assert scenario["n_steps"] == 4000
+
+
+def test_modelled_state_sensors_load(tmp_path):
+    path = tmp_path / "sensors.toml"
+    path.write_text(SENSORS_TEXT.replace("exact_state = true", "exact_state = false").replace(
+        "[pose]                #", "[pose]\nnoise_std = [[1e-4, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 0, 0]]\n"
+        "latency_periods = 2\ncutoff_hz = 50.0\n#"))
+    s = jb.load_sensors(path, dt=1e-3)
+    assert s.layout == jb.SensorLayout(latency=(2, 0, 0), exact_state=False)
+    assert float(s.params.pose.noise_std[0]) == 1e-4 and float(s.params.pose.noise_std[6]) == 0.0
+    assert 0 < float(s.params.pose.filter_alpha) < 1 and float(s.params.wrench.filter_alpha) == 1.0

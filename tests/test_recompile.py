@@ -34,7 +34,8 @@ def test_new_seed_move_or_torso_does_not_recompile():
         with jax.log_compiles():
             first = jb.simulate_trajectory(params, SHORT)
             compiled_once = handler.hits
-            noisy = params._replace(controller=params.controller._replace(force_noise_std=jnp.asarray(1.0, dtype=jnp.float64)))
+            wrench = params.sensors.wrench._replace(noise_std=jnp.full(18, 1.0, dtype=jnp.float64))
+            noisy = params._replace(sensors=params.sensors._replace(wrench=wrench))
             a = jb.simulate_trajectory(noisy, SHORT)
             b = jb.simulate_trajectory(noisy._replace(seed=jnp.asarray(7, dtype=jnp.uint32)), SHORT)
             moved = params._replace(reference=jb.make_reference(

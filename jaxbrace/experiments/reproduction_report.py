@@ -171,7 +171,7 @@ def write_report(path, summary, params, gain_sets, scenario):
             ["e'' in the regressor", scenario.acceleration_source + " (plant acceleration of the previous period)", "configs/controller.toml"],
             ["torso mass M_T", "0.5 kg per translational DOF", "configs/torso.toml"],
             ["torso y, z and rotational stiffness/damping", "see configs/torso.toml", "configs/torso.toml"],
-            ["measured wrench", "exact, no noise or filter (options exist)", "configs/controller.toml"],
+            ["measured wrench", "exact, no noise or filter (options exist)", "configs/sensors.toml"],
             ["Eq. (30) sign", "F_m - F_ref (the printed sign is inconsistent with Eq. (28))", "jaxbrace/_control.py"],
         ]),
         "",

@@ -176,8 +176,12 @@ def _pad_xml(brace, pads, params):
     return {k: "\n      ".join(v) for k, v in out.items()}
 
 
-def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = FEParams()):
+def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = FEParams(),
+             actuator: str = "position"):
     """(MjModel, info dict) of brace + flex torso + pads.
+
+    actuator: "position" (ctrl = leg length, the PD drive of `params.kp`, `params.kv`) or
+    "motor" (ctrl = leg force, N: the closed loop of `jb.FEPlant`).
 
     info: points, tets, mass (kg), volume (m^3), pads (list of (ring, centre, normal)),
     pad_geoms (18,) geom ids, flex_bodies (ids of the unpinned vertex bodies).
@@ -199,7 +203,7 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     xml = brace_mjcf(
         brace, timestep=params.timestep, integrator=params.integrator, extra_worldbody=flex,
         extra_body=_pad_xml(brace, pads, params), contact=True,
-        actuator="position", position_gains=(params.kp, params.kv),
+        actuator=actuator, position_gains=(params.kp, params.kv),
     )
     model = mujoco.MjModel.from_xml_string(xml)
     flex_bodies = np.unique(model.flex_vertbodyid[model.flex_vertbodyid > 0])

@@ -1,0 +1,146 @@
+"""Sensor models: what the controller gets from the plant, as pure functions.
+
+The plant reports the truth each control period as `Signals` (pose q, rate qd and the
+interaction wrench, each (18,)); `sense` turns it into the `Signals` the controller
+measures. Each channel (pose, velocity, wrench) runs the same chain, per component:
+
+    raw     = quantise(saturate(truth + bias + noise))      the transducer and its ADC
+    late    = raw of `latency` periods ago                  transport delay (n periods)
+    sample  = last delivered value if the sample is lost    dropout, hold last value
+    out     = out + alpha (sample - out)                    first-order low-pass (alpha = 1: off)
+
+noise ~ N(0, noise_std^2) per component, drawn from `fold_in(PRNGKey(seed), k)`; a lost
+sample (probability `dropout` per channel and period) keeps the previous value. Every
+setting except the latency is an array leaf (differentiable: the quantiser passes the
+gradient straight through; vmappable). The latency is a buffer length and so static
+(`SensorLayout`), as is `exact_state`: the pose and velocity are then passed through
+untouched (today's ideal encoders; their parameters are unused) — the default.
+
+With the defaults (exact state, noise-free unfiltered wrench) the measured wrench is
+the plant's and `jb.simulate` gives the numbers it gave before sensors existed.
+"""
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+CHANNELS = ("pose", "velocity", "wrench")
+
+
+class Signals(NamedTuple):
+    """One sample of the brace's signals, truth (from a plant) or measurement (to a controller)."""
+
+    q: jnp.ndarray  # (18,) ring poses (m, rad), see _types.py
+    qd: jnp.ndarray  # (18,) their rates dq/dt
+    wrench: jnp.ndarray  # (18,) generalised wrench the brace exerts on the torso (N, N m)
+
+
+class ChannelParams(NamedTuple):
+    """Sensor model of one channel; per-component arrays are (18,) in the units of the channel."""
+
+    noise_std: jnp.ndarray  # (18,) white noise standard deviation
+    bias: jnp.ndarray  # (18,) constant offset
+    quantum: jnp.ndarray  # (18,) quantisation step; 0 = off
+    saturation: jnp.ndarray  # (18,) |reading| clipped to this; inf = off
+    dropout: jnp.ndarray  # () probability that a period's sample is lost (value held)
+    filter_alpha: jnp.ndarray  # () first-order low-pass coefficient in (0, 1]; 1 = off
+
+
+class SensorParams(NamedTuple):
+    pose: ChannelParams
+    velocity: ChannelParams
+    wrench: ChannelParams
+
+
+class SensorLayout(NamedTuple):
+    """Static structure of the sensors (hashable; part of the Scenario)."""
+
+    latency: tuple = (0, 0, 0)  # periods of delay of pose, velocity, wrench
+    exact_state: bool = True  # pose and velocity are the plant's, untouched
+
+
+class SensorState(NamedTuple):
+    delay: tuple  # per channel (latency, 18) raw samples, oldest first (latency 0: (0, 18))
+    held: Signals  # last delivered sample per channel (dropout)
+    filtered: Signals  # low-pass state per channel (the last output)
+
+
+def ideal_channel(filter_alpha=1.0) -> ChannelParams:
+    """A channel that passes its input through (noise, bias, quantum 0; no saturation, dropout)."""
+    z = jnp.zeros(18)
+    return ChannelParams(noise_std=z, bias=z, quantum=z, saturation=jnp.full(18, jnp.inf),
+                         dropout=jnp.asarray(0.0, dtype=jnp.float64),
+                         filter_alpha=jnp.asarray(filter_alpha, dtype=jnp.float64))
+
+
+def ideal_sensors() -> SensorParams:
+    return SensorParams(ideal_channel(), ideal_channel(), ideal_channel())
+
+
+def lowpass_alpha(cutoff_hz: float, dt: float) -> float:
+    """First-order low-pass coefficient for a cutoff (Hz) sampled at dt (s); 0 Hz = off (1.0).
+
+    Backward-Euler discretisation of tau y' + y = u with tau = 1 / (2 pi f_c):
+    alpha = dt / (dt + tau).
+    """
+    import math
+
+    if cutoff_hz <= 0:
+        return 1.0
+    tau = 1.0 / (2 * math.pi * cutoff_hz)
+    return dt / (dt + tau)
+
+
+def _transduce(p: ChannelParams, truth, key):
+    """Bias, noise, saturation and quantisation of one channel's (18,) sample."""
+    x = truth + p.bias + p.noise_std * jax.random.normal(key, truth.shape, dtype=truth.dtype)
+    x = jnp.clip(x, -p.saturation, p.saturation)
+    on = p.quantum > 0
+    step = jnp.where(on, p.quantum, 1.0)
+    rounded = jnp.round(x / step) * step
+    # straight-through: the value is quantised, the gradient is that of x
+    return jnp.where(on, x + jax.lax.stop_gradient(rounded - x), x)
+
+
+def _channel(p: ChannelParams, buf, held, filtered, truth, key):
+    """One period of one channel: returns (output, buffer, held, filtered)."""
+    k_noise, k_drop = jax.random.split(key)
+    raw = _transduce(p, truth, k_noise)
+    if buf.shape[0]:  # latency: deliver the oldest, push the newest
+        late, buf = buf[0], jnp.concatenate([buf[1:], raw[None]])
+    else:
+        late = raw
+    lost = jax.random.uniform(k_drop, dtype=truth.dtype) < p.dropout
+    sample = jnp.where(lost, held, late)
+    out = filtered + p.filter_alpha * (sample - filtered)
+    return out, buf, sample, out
+
+
+def sensor_init(layout: SensorLayout, truth: Signals) -> SensorState:
+    """Sensor state before period 0: the brace has been at rest at `truth` (every buffer,
+    hold and filter state holds it)."""
+    bufs = tuple(jnp.broadcast_to(x, (n, 18)) for x, n in zip(truth, layout.latency))
+    return SensorState(delay=bufs, held=truth, filtered=truth)
+
+
+def sense(params: SensorParams, layout: SensorLayout, state: SensorState, truth: Signals, key):
+    """One period: the measurement of `truth` (Signals) and the new SensorState.
+
+    key: a PRNG key for this period (noise and dropout); `sensor_key(seed, k)`.
+    """
+    keys = jax.random.split(key, 3)
+    outs, bufs, helds, filts = [], [], [], []
+    for i, name in enumerate(CHANNELS):
+        if layout.exact_state and name != "wrench":
+            out, buf, held, filt = truth[i], state.delay[i], truth[i], truth[i]
+        else:
+            out, buf, held, filt = _channel(getattr(params, name), state.delay[i], state.held[i],
+                                            state.filtered[i], truth[i], keys[i])
+        outs.append(out), bufs.append(buf), helds.append(held), filts.append(filt)
+    return Signals(*outs), SensorState(tuple(bufs), Signals(*helds), Signals(*filts))
+
+
+def sensor_key(seed, k):
+    """The PRNG key of period k (int) for the noise seed `seed` (uint32 array or int)."""
+    return jax.random.fold_in(jax.random.PRNGKey(seed), k)
