@@ -88,6 +88,7 @@ def run_mismatch(base, scenario, gain_set1, log):
         ("ring masses and inertias -10 %", base, perfect._replace(brace=scale(0.9))),
         ("torso mass known to the controller", base, perfect._replace(torso_mass=base.torso.mass)),
         ("plant torso mass x4 (2 kg), unknown", base._replace(torso=heavy_torso), perfect),
+        ("assumed torso mass x10 the plant's", base, perfect._replace(torso_mass=10.0 * base.torso.mass)),
     ]
     desired = np.array([float(base.controller.desired_mass[0]), float(base.controller.desired_damping[0]),
                         float(base.controller.desired_stiffness[0])])
@@ -198,6 +199,13 @@ def _report(path, summary):
     diffs = [abs(r["position_final_error_pct"] - r["predicted_final_error_pct"]) for r in fe
              if r["status"] != "diverged"]
     worst = max(diffs) if diffs else float("nan")
+    cl = summary["fe_closed_loop_stiffness"]
+    cl_gap = max(abs(r["predicted_from_closed_loop_pct"] - r["signed_final_error_pct"]) for r in cl)
+    ref = {r["controller"]: r for r in mm if r["case"].startswith("exact brace model")}
+    stable = [r for r in mm if r["status"] != "diverged"]
+    pos_gap = max(abs(r["position_final_error_pct"] - ref[r["controller"]]["position_final_error_pct"]) for r in stable)
+    imp_gap = max(abs(r["impedance_mpe"] - ref[r["controller"]]["impedance_mpe"]) for r in stable)
+    diverged = sorted({r["case"] for r in mm if r["status"] == "diverged"})
     lines = [
         "# Closed loop around the FE torso, and the controller's model mismatch",
         "",
@@ -230,7 +238,9 @@ def _report(path, summary):
         "",
         "Why they differ: the relation holds for the stiffness the closed loop actually meets. At the end "
         "of each closed-loop run the measured force over the ring's displacement, K_cl = F / x, put into "
-        "the same relation, K_cl / (K_cl + K_d), gives the measured final error (table below): the "
+        "the same relation, K_cl / (K_cl + K_d), gives the signed final error (x_d - x) / x_d to within "
+        f"{cl_gap:.2f} percentage points in every case (table below; a negative value is a ring pulled "
+        "past the target, where the torso's force falls as it moves): the "
         "controller does what the steady-state relation says; what changes is the torso's stiffness. "
         "The FE torso is not a per-ring spring: K_eff is a secant slope over the whole open-loop move "
         "under a stiff position drive, while the closed loop stops part of the way, under other forces "
@@ -240,7 +250,7 @@ def _report(path, summary):
         "prediction is not meaningful there.",
         "",
         _table(["case", "ring", "controller", "final_x_mm", "final_force_n", "closed_loop_stiffness_n_per_m",
-                "predicted_from_closed_loop_pct", "position_final_error_pct", "fe_effective_stiffness_n_per_m"],
+                "predicted_from_closed_loop_pct", "signed_final_error_pct", "fe_effective_stiffness_n_per_m"],
                summary["fe_closed_loop_stiffness"]),
         "",
         "![position error](fe_position_error.png)",
@@ -255,13 +265,22 @@ def _report(path, summary):
         "",
         "Plant: the full 18-DOF brace with limb masses and the analytic torso (configs), default "
         f"scenario ({summary['mismatch_scenario']['n_steps']} steps of {summary['mismatch_scenario']['dt']:g} s). "
-        "Only the controller's IDC model changes (`SimParams.model`), except in the last row, where the "
+        "Only the controller's IDC model changes (`SimParams.model`), except in the row where the "
         "plant's torso is 4x heavier and the controller is not told. `impedance_mpe`: mean of the Table 5 "
         "mass, damping and stiffness errors of the RLS estimates; `final_impedance_error_pct`: error of "
         "the final estimates against the desired impedance.",
         "",
         _table(["case", "controller", "status", "position_final_error_pct", "position_mpe", "impedance_mpe",
                 "final_impedance_error_pct", "peak_actuator_force_n"], mm),
+        "",
+        f"Against the default row of the same controller, the stable rows move the final position error by "
+        f"at most {pos_gap:.3f} percentage points and the mean impedance-estimate error by at most "
+        f"{imp_gap:.2f} points: the position is set by K_T / (K_T + K_d), which no IDC model error changes, "
+        "and the model errors show in the transients the RLS sees. "
+        + (f"Diverged: {', '.join(diverged)} (the assumed torso mass enters the IDC as extra inertia while "
+           "its inertial force is removed from the feed-forward one period late, an acceleration feedback "
+           "that turns unstable when the assumed mass is large against the rings')." if diverged else
+           "No row diverged."),
         "",
         "Regenerate: `python -m jaxbrace.experiments.closed_loop --out results` "
         "(`--quick`: coarse FE mesh, shorter runs).",
@@ -312,6 +331,7 @@ def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print)
                 closed_rows.append(dict(case=case, ring=RINGS[r], controller=ctrl, final_x_mm=1e3 * x_end,
                                         final_force_n=f_end, closed_loop_stiffness_n_per_m=k_cl,
                                         predicted_from_closed_loop_pct=100 * k_cl / (k_cl + k_d),
+                                        signed_final_error_pct=100 * (-0.012 - x_end) / -0.012,
                                         position_final_error_pct=fe_rows[-1]["position_final_error_pct"],
                                         fe_effective_stiffness_n_per_m=k_eff))
     _write_csv(out / "fe_torso.csv", fe_rows, FE_COLUMNS)
