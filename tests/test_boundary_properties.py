@@ -13,7 +13,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxbrace as jb
-from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_TORSO
+from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_SENSORS, DEFAULT_TORSO
 from jaxbrace.experiments.cli import build_parser
 from tuning import config as tuning_config
 
@@ -22,6 +22,7 @@ LOADERS = {
     "torso": (jb.load_torso, DEFAULT_TORSO),
     "scenario": (jb.load_scenario_dict, DEFAULT_SCENARIO),
     "controller": (jb.load_controller, DEFAULT_CONTROLLER),
+    "sensors": (jb.load_sensors, DEFAULT_SENSORS),
     "tuning": (tuning_config.load, tuning_config.CONFIG_PATH),
 }
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
@@ -106,7 +107,8 @@ def test_a_mutated_config_loads_or_is_refused_by_field(name, tmp_path):
         except jb.ConfigError as err:
             assert str(err).startswith(f"{path}: "), err
             return
-        assert _all_finite(out.params if name == "controller" else out), "loaded a non-finite value"
+        loaded = out.params if name in ("controller", "sensors") else out
+        assert _all_finite(loaded), "loaded a non-finite value"
 
     check()
 

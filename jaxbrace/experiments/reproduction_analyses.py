@@ -25,7 +25,7 @@ WINDOW_EVERY_STEPS = 50
 LONG_HORIZON_STEPS = 10000  # 10 s at dt = 1 ms: long enough for the window mean to near its limit
 HIGH_K3_VALUES = (1.0, 1.25, 1.5)  # the tuning grid's (results/tuning, landscape pairs) K3 >= 1
 PARTNER_VALUES = (0.5, 0.75, 1.0, 1.25, 1.5)  # K1 or K2 >= 0.5, the other gain 0
-BOOTSTRAP_NOISE_N = 2.0  # force noise when the controller config has none (its noise_std_n = 0)
+BOOTSTRAP_NOISE_N = 2.0  # x-force noise (N) when the sensors config has none
 BOOTSTRAP_RECORDS = 1000
 BOOTSTRAP_SEED = 0
 
@@ -208,10 +208,10 @@ def run_table4_analyses(params, data, n_records=BOOTSTRAP_RECORDS, seed=BOOTSTRA
     xi = list(X_INDICES)
     model = np.asarray(jax.vmap(lambda a, b, c: torso_wrench(params.torso, a, b, c))(q, qd, qdd))
     residual = float(np.max(np.abs(model[:, xi] - data["fx"])))
-    cfg_noise = float(params.controller.force_noise_std)
+    cfg_noise = float(np.max(np.asarray(params.sensors.wrench.noise_std)[xi]))
     noise = cfg_noise if cfg_noise > 0 else BOOTSTRAP_NOISE_N
-    source = ("the controller config's noise_std_n" if cfg_noise > 0 else
-              "assumed: the controller config has noise_std_n = 0")
+    source = ("the sensors config's x-force noise" if cfg_noise > 0 else
+              "assumed: the sensors config has no x-force noise")
     rows = []
     for r in range(3):
         x, xd, xdd, f = q[:, xi[r]], qd[:, xi[r]], qdd[:, xi[r]], data["fx"][:, r]

@@ -165,7 +165,8 @@ def write_report(path, summary, params, gain_sets, scenario):
     crit = V.POSITION_CRITERION_PCT
     ok_final = [r["position_final_error_pct"] for r in t5 if r["status"] != "diverged"
                 and not (r["controller"] == "PIC" and r["gain_set"] == "set2")]
-    noise, alpha = float(ctrl.force_noise_std), float(ctrl.force_filter_alpha)
+    wrench_sensor = params.sensors.wrench
+    noise, alpha = float(np.max(wrench_sensor.noise_std)), float(wrench_sensor.filter_alpha)
     lines = [
         "# Reproduction of the paper's Sections 4.2-4.3 on the analytical model",
         "",
@@ -250,7 +251,7 @@ def write_report(path, summary, params, gain_sets, scenario):
             ["torso mass M_T", f"{V.fmt(float(torso.mass[0, 0]))} kg per translational DOF", "configs/torso.toml"],
             ["torso y, z and rotational stiffness/damping", "see configs/torso.toml", "configs/torso.toml"],
             ["measured wrench", ("exact, no noise or filter (options exist)" if noise == 0 and alpha == 1 else
-                                 f"noise {V.fmt(noise)} N, filter coefficient {V.fmt(alpha)}"), "configs/controller.toml"],
+                                 f"noise {V.fmt(noise)} N, filter coefficient {V.fmt(alpha)}"), "configs/sensors.toml"],
             ["Eq. (30) sign", "F_m - F_ref (the printed sign is inconsistent with Eq. (28))", "jaxbrace/_control.py"],
         ]),
         "",
