@@ -120,7 +120,7 @@ WORDS = st.sampled_from(["0", "-5", "2.5", "1", "1000", "nan", "", "results", "/
 
 
 @SETTINGS
-@given(st.sampled_from(["reproduce", "hold", "twin", "tune", "bench", "nope"]),
+@given(st.sampled_from(["reproduce", "hold", "twin", "closed-loop", "tune", "bench", "nope"]),
        st.lists(st.one_of(OPTIONS, WORDS), max_size=5))
 def test_a_mutated_command_line_parses_or_is_a_usage_error(command, words):
     parser = build_parser()

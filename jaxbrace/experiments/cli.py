@@ -3,7 +3,7 @@
 Every command takes the same flags: `--out DIR` is the root of the results tree (each
 command writes its own subfolder of it), `--config DIR` a folder of TOML files that
 override the packaged defaults (`brace.toml`, `torso.toml`, `controller.toml`,
-`scenario.toml`, `tuning.toml`; see `jb.config_paths`), `--devices N` the number of XLA
+`scenario.toml`, `sensors.toml`, `tuning.toml`; see `jb.config_paths`), `--devices N` the number of XLA
 CPU devices that patient batches are split over (default: one per core); `--quick` and
 `--seed` where a smaller run or a seed makes sense. Numbers are checked when parsed.
 """
@@ -19,6 +19,8 @@ COMMANDS = {
                   "OUT/reproduction/, OUT/REPRODUCTION.md", True, False),
     "hold": ("open-loop feedforward of the -12 mm move and its instability", "OUT/hold/", False, False),
     "twin": ("the MuJoCo/MJX twin: cross-check, FE torso, throughput", "OUT/mujoco/", True, False),
+    "closed-loop": ("PIC and NPIC behind the measurement boundary on the FE torso; model mismatch",
+                    "OUT/closed_loop/", True, False),
     "tune": ("gain tuning, Monte Carlo, sweeps, landscape, Pareto (a JOB of tuning/)", "OUT/tuning/",
              True, True),
     "bench": ("benchmark of the closed-loop rollout against its peers", "OUT/bench/", True, False),
@@ -119,6 +121,10 @@ def run(args) -> int:
         from .twin_report import run_twin
 
         run_twin(args.out, config_dir=args.config, quick=args.quick, log=_log)
+    elif args.command == "closed-loop":
+        from .closed_loop import run_closed_loop
+
+        run_closed_loop(args.out, config_dir=args.config, quick=args.quick, log=_log)
     elif args.command == "bench":
         from .bench import run_bench
 
