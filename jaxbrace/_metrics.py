@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from ._control import ControllerParams
-from ._simulate import STATUS_DIVERGED, Trajectory
+from ._types import STATUS_DIVERGED, Trajectory
 
 CONTACT_AREA_M2 = 6e-4  # 6 cm^2 contact pad, paper Section 4.1
 

@@ -44,15 +44,12 @@ from ._control import (
     controller_step,
 )
 from ._kinematics import leg_lengths
+from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import SensorLayout, SensorParams, SensorState, Signals, sense, sensor_init, sensor_key
 from ._trajectory import Reference, check_reference
-from ._types import Brace, State, Torso
+from ._types import STATUS_DIVERGED, STATUS_LIMIT, STATUS_NAMES, STATUS_OK, Brace, State, Torso, Trajectory
 
-STATUS_OK = 0
-STATUS_LIMIT = 1
-STATUS_DIVERGED = 2
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_LIMIT: "limit hit", STATUS_DIVERGED: "diverged"}
 
 # A state beyond these is called diverged (the brace's workspace is a few cm and rad).
 _MAX_TRANSLATION = 0.2  # m
@@ -90,21 +87,6 @@ class LoopState(NamedTuple):
     sensors: SensorState
     controller: ControllerState
     status: jnp.ndarray  # () int
-
-
-class Trajectory(NamedTuple):
-    """Per-step records, each with a leading time axis (n_steps,)."""
-
-    t: jnp.ndarray
-    x: jnp.ndarray  # (n, 3) ring x positions (m), the plant's
-    x_desired: jnp.ndarray  # (n, 3)
-    x_virtual: jnp.ndarray  # (n, 3)
-    force: jnp.ndarray  # (n, 3) measured x force (N), brace on torso
-    theta_hat: jnp.ndarray  # (n, 3, 3) RLS [M^, C^, K^] per ring
-    tau_abs_max: jnp.ndarray  # (n,) max |actuator force| (N)
-    stroke_abs_max: jnp.ndarray  # (n,) max |leg length - home length| (m)
-    status: jnp.ndarray  # (n,) running status
-    full: tuple = ()  # (q, qd, qdd, tau) each (n, 18) when scenario.record_full
 
 
 def _check_scenario(scenario: Scenario):
@@ -219,8 +201,6 @@ def simulate(params: SimParams, scenario: Scenario):
 
     jit-compiled (scenario static); differentiable and vmappable in params.
     """
-    from ._metrics import compute_metrics
-
     traj = simulate_trajectory(params, scenario)
     disp_x = params.reference.displacement[jnp.asarray(X_INDICES)]
     return traj, compute_metrics(traj, params.controller, disp_x)

@@ -14,6 +14,7 @@ angular velocity of ring k is left_jacobian(theta_k) @ dtheta_k/dt.
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 
 
 class Brace(NamedTuple):
@@ -54,3 +55,25 @@ class State(NamedTuple):
 
     q: jax.Array  # (18,) generalised coordinates
     qd: jax.Array  # (18,) their time derivatives
+
+
+# Per-trajectory status of a closed-loop run (int array leaf; the worst seen so far).
+STATUS_OK = 0  # nothing unusual
+STATUS_LIMIT = 1  # an actuator force or stroke limit was exceeded at some step (the run goes on)
+STATUS_DIVERGED = 2  # non-finite or absurd state; the state is frozen from then on
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_LIMIT: "limit hit", STATUS_DIVERGED: "diverged"}
+
+
+class Trajectory(NamedTuple):
+    """Per-step records, each with a leading time axis (n_steps,)."""
+
+    t: jnp.ndarray
+    x: jnp.ndarray  # (n, 3) ring x positions (m), the plant's
+    x_desired: jnp.ndarray  # (n, 3)
+    x_virtual: jnp.ndarray  # (n, 3)
+    force: jnp.ndarray  # (n, 3) measured x force (N), brace on torso
+    theta_hat: jnp.ndarray  # (n, 3, 3) RLS [M^, C^, K^] per ring
+    tau_abs_max: jnp.ndarray  # (n,) max |actuator force| (N)
+    stroke_abs_max: jnp.ndarray  # (n,) max |leg length - home length| (m)
+    status: jnp.ndarray  # (n,) running status
+    full: tuple = ()  # (q, qd, qdd, tau) each (n, 18) when scenario.record_full

@@ -1,0 +1,68 @@
+"""The house rules of the layout: the library has no import cycles, experiment and
+report code uses only the public API, and every command takes the common flags."""
+
+import ast
+from pathlib import Path
+
+import pytest
+
+import jaxbrace
+from jaxbrace.experiments.cli import COMMANDS, build_parser
+
+PACKAGE = Path(jaxbrace.__file__).parent
+
+
+def _imports(path: Path, package: str) -> set:
+    """Absolute names of the modules a file imports (anywhere in it), relative ones resolved."""
+    tree = ast.parse(path.read_text())
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")[: len(package.split(".")) - node.level + 1]
+                name = ".".join(base + ([node.module] if node.module else []))
+            else:
+                name = node.module
+            out.add(name)
+            out.update(f"{name}.{a.name}" for a in node.names)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
+
+
+def test_library_modules_import_no_cycle():
+    modules = {p.stem: p for p in PACKAGE.glob("_*.py") if p.stem != "__init__"}
+    graph = {m: {n.split(".")[1] for n in _imports(p, "jaxbrace") if n.startswith("jaxbrace._")
+                 and n.split(".")[1] in modules and n.count(".") >= 1} - {m}
+             for m, p in modules.items()}
+    done, stack = set(), []
+
+    def visit(m):
+        if m in stack:
+            raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(m):] + [m]))
+        if m in done:
+            return
+        stack.append(m)
+        for n in sorted(graph[m]):
+            visit(n)
+        stack.pop()
+        done.add(m)
+
+    for m in sorted(graph):
+        visit(m)
+
+
+@pytest.mark.parametrize("path", sorted((PACKAGE / "experiments").rglob("*.py")), ids=lambda p: p.name)
+def test_experiment_code_uses_only_the_public_api(path):
+    package = "jaxbrace.experiments" + ("".join(f".{x}" for x in path.relative_to(PACKAGE / "experiments").parts[:-1]))
+    private = sorted(n for n in _imports(path, package)
+                     if n.startswith("jaxbrace._") or n.startswith("jaxbrace.twin._"))
+    assert not private, f"{path.name} imports private modules: {private}"
+
+
+@pytest.mark.parametrize("command", list(COMMANDS))
+def test_every_command_takes_out_config_devices(command):
+    parser = build_parser()
+    argv = [command] + (["all"] if command == "tune" else [])
+    args = parser.parse_args(argv + ["--out", "somewhere", "--devices", "2"])
+    assert str(args.out) == "somewhere" and args.devices == 2 and args.config is None
