@@ -357,7 +357,8 @@ def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print)
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m jaxbrace.experiments.closed_loop", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m jaxbrace.experiments.closed_loop", description="PIC and NPIC (gain set 1) closed around the FE torso, and the "
+                                 "controller's model mismatch on the analytic plant (writes <out>/closed_loop/).")
     ap.add_argument("--out", default="results", help="root of the results tree (writes closed_loop/)")
     ap.add_argument("--config", default=None, help="folder of TOML files overriding the packaged configs")
     ap.add_argument("--quick", action="store_true", help="coarse FE mesh, shorter runs")
