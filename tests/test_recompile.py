@@ -8,7 +8,8 @@ import numpy as np
 
 import jaxbrace as jb
 
-SHORT = jb.Scenario(controller="pic", n_steps=30, dt=1e-3)
+# test_closed_loop.py's PIC scenario: its rollout may be compiled already (then 0 compiles here)
+SHORT = jb.Scenario(controller="pic", n_steps=2000, dt=1e-3, integrator="semi_implicit_euler")
 
 
 class _CompileLog(logging.Handler):
@@ -39,14 +40,14 @@ def test_new_seed_move_or_torso_does_not_recompile():
             a = jb.simulate_trajectory(noisy, SHORT)
             b = jb.simulate_trajectory(noisy._replace(seed=jnp.asarray(7, dtype=jnp.uint32)), SHORT)
             moved = params._replace(reference=jb.make_reference(
-                jnp.zeros(18).at[0].set(-0.004), 0.02, jnp.zeros(18).at[6].set(1e-3)))
+                jnp.zeros(18).at[0].set(-0.004), 0.5, jnp.zeros(18).at[6].set(1e-3)))
             c = jb.simulate_trajectory(moved, SHORT)
             soft = params._replace(torso=params.torso._replace(stiffness=params.torso.stiffness * 0.5))
             d = jb.simulate_trajectory(soft, SHORT)
     finally:
         root.removeHandler(handler)
-    assert compiled_once == 1
-    assert handler.hits == 1, "a new seed, move or torso recompiled the rollout"
+    assert compiled_once <= 1
+    assert handler.hits == compiled_once, "a new seed, move or torso recompiled the rollout"
     # and the values did change, so the leaves reached the computation
     assert not np.array_equal(np.asarray(a.force), np.asarray(b.force))
     assert not np.allclose(np.asarray(c.x_desired), np.asarray(first.x_desired))

@@ -48,13 +48,15 @@ def _truths(n, seed=0):
     return [jb.Signals(*(jnp.asarray(rng.normal(size=18)) for _ in range(3))) for _ in range(n)]
 
 
+_SENSE = jax.jit(jb.sense, static_argnums=(1,))  # compiled once per layout for the module
+
+
 def _run_sensor(channel: jb.ChannelParams, layout: jb.SensorLayout, truths, seed=0):
     sensors = jb.ideal_sensors()._replace(wrench=channel)
     state = jb.sensor_init(layout, truths[0])
     out = []
-    sense = jax.jit(jb.sense, static_argnums=(1,))
     for k, truth in enumerate(truths):
-        m, state = sense(sensors, layout, state, truth, jb.sensor_key(seed, k))
+        m, state = _SENSE(sensors, layout, state, truth, jb.sensor_key(seed, k))
         out.append(np.asarray(m.wrench))
     return np.stack(out)
 
