@@ -177,7 +177,7 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
     p, ref, dt = ctrl.params, ctrl.reference, ctrl.dt
     q, qd, wrench = measurement
     x_idx = jnp.asarray(X_INDICES)
-    t = k * dt
+    t = jnp.asarray(k, dtype=jnp.float64) * dt
     q_d, qd_d, qdd_d = cubic_trajectory(ref.displacement, ref.move_duration, t)
     qdd_prev = (qd - cstate.qd_prev) / dt
     force = wrench[x_idx]

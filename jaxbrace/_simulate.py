@@ -161,7 +161,7 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
 
     new_carry = keep(LoopState(pstate, truth, sstate, cstate, status), carry)._replace(status=status)
     record = Trajectory(
-        t=k * scenario.dt,
+        t=jnp.asarray(k, dtype=jnp.float64) * scenario.dt,
         x=q[jnp.asarray(X_INDICES)],
         x_desired=command.x_desired,
         x_virtual=command.x_virtual,

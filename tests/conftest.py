@@ -3,6 +3,9 @@ import numpy as np
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+# Strict dtype promotion (as diffrax tests): mixing e.g. int64 and float64 arrays is an error,
+# so an accidental integer or float32 leak into the physics is caught.
+jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import jaxbrace as jb  # noqa: E402
 

@@ -23,12 +23,12 @@ def _pic_one_dof(kd):
         e, ed = c
         s = jnp.clip(k * DT / MOVE, 0, 1)
         xd = -0.012 * (3 * s**2 - 2 * s**3)
-        xd_dot = -0.012 * (6 * s - 6 * s**2) / MOVE * (k * DT < MOVE)
+        xd_dot = jnp.where(k * DT < MOVE, -0.012 * (6 * s - 6 * s**2) / MOVE, 0.0)
         f = K_T * (xd - e) + C_T * (xd_dot - ed)
         edd = (f - C_D * ed - kd * e) / M_D
         ed = ed + DT * edd
         return (e + DT * ed, ed), None
-    (e, _), _ = jax.lax.scan(step, (0.0, 0.0), jnp.arange(N))
+    (e, _), _ = jax.lax.scan(step, (0.0, 0.0), jnp.arange(N, dtype=jnp.float64))
     return jnp.abs(e) / 0.012 * 100
 
 

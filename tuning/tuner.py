@@ -120,7 +120,8 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
             opt_state = state.opt_state
             opt_state.hyperparams["learning_rate"] = jnp.asarray(
                 float(cfg["learning_rate"]) * state.lr_scale)
-            upd, opt_state = opt.update(g, opt_state, jnp.asarray(state.u))
+            with jax.numpy_dtype_promotion("standard"):  # optax mixes its int32 step count with floats
+                upd, opt_state = opt.update(g, opt_state, jnp.asarray(state.u))
             u_new = np.asarray(optax.projections.projection_box(
                 optax.apply_updates(jnp.asarray(state.u), upd), 0.0, 1.0))
             state = state._replace(u=u_new, opt_state=opt_state, best_loss=best_loss,
