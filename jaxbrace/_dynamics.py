@@ -17,11 +17,13 @@ M = sum w J^T J and C qd = sum w J^T (dJ/dt qd) (+ the gyroscopic term of the ri
 check that both routes, and the Euler-Lagrange equations of `kinetic_energy`, agree.
 """
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from ._kinematics import leg_geometry, ring_poses
-from ._rotation import left_jacobian
+from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
 
@@ -208,3 +210,153 @@ def coriolis_matrix(brace: Brace, q, qd):
         + jnp.einsum("ikj,k->ij", dm, qd)
         - jnp.einsum("jki,k->ij", dm, qd)
     )
+
+
+class BraceTerms(NamedTuple):
+    """Every state-dependent term of the brace at (q, qd), from one pass over the geometry."""
+
+    mass: jax.Array  # (18, 18) M(q)
+    bias: jax.Array  # (18,) C(q, qd) qd + G(q)
+    jacobian: jax.Array  # (18, 18) J = d leg_lengths / dq
+    lengths: jax.Array  # (18,) leg lengths (m)
+
+
+def _cross(a, b):
+    """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
+    return jnp.stack(
+        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
+        axis=-1,
+    )
+
+
+def brace_terms(brace: Brace, q, qd) -> BraceTerms:
+    """M(q), C(q, qd) qd + G(q), J(q) and the leg lengths in one pass (the rollout's hot path).
+
+    The same model as `mass_matrix`, `coriolis_forces`, `gravity_forces`, `jacobian` and
+    `leg_lengths` (tests/test_dynamics.py checks them against each other to ~1e-13), but
+    the leg geometry, the body Jacobians and the ring velocities are computed once and
+    shared, and C qd comes from the closed-form velocity-product accelerations instead of
+    a second-order jvp:
+
+      joint point p = c + R r:   v = dc/dt + w x R r,   a_bias = alpha x R r + w x (w x R r),
+                                 w = J_l(theta) dtheta/dt, alpha = dJ_l/dt dtheta/dt;
+      leg d = b - a, l = |d|, s = d / l:
+        dl/dt = s . dd/dt,  ds/dt = (dd/dt - s dl/dt) / l,
+        d2l/dt2 = ds/dt . dd/dt + s . d2d/dt2,
+        d2s/dt2 = (d2d/dt2 - 2 ds/dt dl/dt - s d2l/dt2) / l   (all at qdd = 0).
+
+    Args:
+      q: (18,) pose; qd: (18,) its time derivative.
+    Returns:
+      BraceTerms (SI units: kg, kg m, kg m^2 in M; N, N m in the bias; m in lengths).
+    """
+    dtype = q.dtype
+    q6, qd6 = q.reshape(3, 6), qd.reshape(3, 6)
+    thetas, theta_dot = q6[:, 3:], qd6[:, 3:]
+    rot = rotation_matrix(thetas)  # (3, 3, 3) rings B, C, D
+    jl, jl_dot = jax.jvp(left_jacobian, (thetas,), (theta_dot,))
+    omega = jnp.einsum("kij,kj->ki", jl, theta_dot)
+    alpha = jnp.einsum("kij,kj->ki", jl_dot, theta_dot)
+    zero3 = jnp.zeros((1, 3), dtype)
+
+    # Bodies 0..3 (0 = fixed ring A); SGP k joins body k (base) and k + 1 (top).
+    pos = jnp.concatenate([zero3, brace.ring_origins + q6[:, :3]])
+    vel = jnp.concatenate([zero3, qd6[:, :3]])
+    omega4 = jnp.concatenate([zero3, omega])
+    alpha4 = jnp.concatenate([zero3, alpha])
+    rot4 = jnp.concatenate([jnp.eye(3, dtype=dtype)[None], rot])
+    arm_a = jnp.einsum("kij,klj->kli", rot4[:3], brace.lower_points)  # (3, 6, 3)
+    arm_b = jnp.einsum("kij,klj->kli", rot4[1:], brace.upper_points)
+
+    def point_motion(arm, k):
+        w, al = omega4[k][:, None], alpha4[k][:, None]
+        v = vel[k][:, None] + _cross(w, arm)
+        acc = _cross(al, arm) + _cross(w, _cross(w, arm))
+        return pos[k][:, None] + arm, v, acc
+
+    a, va, aa = point_motion(arm_a, slice(0, 3))
+    b, vb, ab = point_motion(arm_b, slice(1, 4))
+    d, dd, ddd = (x.reshape(18, 3) for x in (b - a, vb - va, ab - aa))
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    inv_l = 1.0 / length[:, None]
+    s = d * inv_l
+    l_dot = jnp.sum(s * dd, axis=-1, keepdims=True)
+    s_dot = (dd - s * l_dot) * inv_l
+    l_ddot = jnp.sum(s_dot * dd + s * ddd, axis=-1, keepdims=True)
+    s_ddot = (ddd - 2.0 * s_dot * l_dot - s * l_ddot) * inv_l
+    aa, ab = aa.reshape(18, 3), ab.reshape(18, 3)
+    c1, c2 = brace.cylinder_com[:, None], brace.piston_com[:, None]
+    acc_cyl = aa + c1 * s_ddot
+    acc_pis = ab - c2 * s_ddot
+
+    # Point Jacobians over the 6 coordinates of the carrying body: [I, -skew(R r) J_l].
+    eye = jnp.eye(3, dtype=dtype)
+    jl4 = jnp.concatenate([jnp.zeros((1, 3, 3), dtype), jl])
+
+    def point_jac(arm, jl_body):
+        ang = -skew(arm) @ jl_body[:, None]  # (3, 6, 3, 3)
+        return jnp.concatenate([jnp.broadcast_to(eye, ang.shape), ang], axis=-1)
+
+    ja = point_jac(arm_a, jl4[:3]).at[0].set(0.0).reshape(18, 3, 6)  # SGP 1 base: ring A
+    jb = point_jac(arm_b, jl4[1:]).reshape(18, 3, 6)
+    proj = (eye - s[:, :, None] * s[:, None, :]) * inv_l[:, :, None]
+    jac_s = jnp.concatenate([-proj @ ja, proj @ jb], axis=-1)  # (18, 3, 12)
+    zeros = jnp.zeros_like(ja)
+    jac_cyl = jnp.concatenate([ja, zeros], axis=-1) + brace.cylinder_com[:, None, None] * jac_s
+    jac_pis = jnp.concatenate([zeros, jb], axis=-1) - brace.piston_com[:, None, None] * jac_s
+
+    leg_inertia = brace.cylinder_inertia + brace.piston_inertia
+    rows = jnp.stack(
+        [jnp.sqrt(brace.cylinder_mass)[:, None, None] * jac_cyl,
+         jnp.sqrt(brace.piston_mass)[:, None, None] * jac_pis,
+         jnp.sqrt(leg_inertia)[:, None, None] * jac_s],
+        axis=1,
+    ).reshape(3, 6 * 3 * 3, 12)
+    per_sgp = jnp.einsum("kni,knj->kij", rows, rows)  # (3, 12, 12) over [base, top] ring
+    gvec = brace.gravity
+    leg_force = jnp.stack(
+        [brace.cylinder_mass[:, None] * (acc_cyl - gvec),
+         brace.piston_mass[:, None] * (acc_pis - gvec),
+         leg_inertia[:, None] * s_ddot],
+        axis=1,
+    )  # (18, 3 bodies, 3)
+    leg_gen = jnp.einsum("lbi,lbij->lj", leg_force, jnp.stack([jac_cyl, jac_pis, jac_s], axis=1))
+    per_sgp_gen = leg_gen.reshape(3, 6, 12).sum(axis=1)  # (3, 12)
+
+    # Rings: translational m, rotational J_l^T I_w J_l; bias -m g and J_l^T (I_w alpha + w x I_w w).
+    inertia_w = rot @ brace.ring_inertia @ jnp.swapaxes(rot, -1, -2)
+    rot_mass = jnp.swapaxes(jl, -1, -2) @ inertia_w @ jl
+    i_w = jnp.einsum("kij,kj->ki", inertia_w, omega)
+    moment = jnp.einsum("kij,kj->ki", inertia_w, alpha) + _cross(omega, i_w)
+    ring_bias = jnp.concatenate(
+        [-brace.ring_mass[:, None] * gvec, jnp.einsum("kji,kj->ki", jl, moment)], axis=-1)
+    ring_blocks = jnp.zeros((3, 6, 6), dtype).at[:, :3, :3].set(
+        brace.ring_mass[:, None, None] * eye).at[:, 3:, 3:].set(rot_mass)
+
+    # Assemble over q: ring i (0..2) is the top of SGP i and the base of SGP i + 1.
+    top, base = per_sgp[:, 6:, 6:], per_sgp[:, :6, :6]
+    diag = ring_blocks + top + jnp.concatenate([base[1:], jnp.zeros((1, 6, 6), dtype)])
+    off = per_sgp[1:, :6, 6:]  # (2, 6, 6) M_{i, i+1}
+    z6 = jnp.zeros((6, 6), dtype)
+    mass = jnp.block([
+        [diag[0], off[0], z6],
+        [off[0].T, diag[1], off[1]],
+        [z6, off[1].T, diag[2]],
+    ])
+    mass = 0.5 * (mass + mass.T)
+    bias = (ring_bias + per_sgp_gen[:, 6:]
+            + jnp.concatenate([per_sgp_gen[1:, :6], jnp.zeros((1, 6), dtype)])).reshape(18)
+    rows_j = jnp.concatenate(
+        [-jnp.einsum("li,lij->lj", s, ja), jnp.einsum("li,lij->lj", s, jb)], axis=-1
+    ).reshape(3, 6, 12)
+    jj = rows_j[:, :, 6:]  # over the top ring
+    jsub = rows_j[1:, :, :6]  # SGP k+1 over its base ring k
+    z = jnp.zeros((6, 6), dtype)
+    jacobian = jnp.block([
+        [jj[0], z, z],
+        [jsub[0], jj[1], z],
+        [z, jsub[1], jj[2]],
+    ])
+    return BraceTerms(mass=mass, bias=bias, jacobian=jacobian, lengths=length)

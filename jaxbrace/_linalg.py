@@ -91,3 +91,105 @@ def solve_spd(a, b):
     is a ratio of positive leading principal minors), at about half the cost of `solve`.
     """
     return _linear_solve(a, b, pivoting=False, symmetric=True)
+
+
+# ---------------------------------------------------------------------------------------
+# Batched Gauss-Jordan on small blocks and the brace's two structured solves.
+#
+# The rollout solves two 18 x 18 systems per step whose 6 x 6 block structure follows
+# from the platforms: SGP k's legs depend only on rings k-1 and k, so
+#   J   (legs x q) is block lower-bidiagonal: J^T tau = F is block back-substitution;
+#   M   (q x q) is block-tridiagonal (platform k couples rings k-1 and k).
+# Both reduce to a few 6 x 6 eliminations done at once for several blocks (a leading
+# batch axis), so one step of XLA operations serves every block: 6 sequential steps for
+# J^T, 12 for M, against 18 each (and ~10x the flops) for the dense 18 x 18 eliminations.
+# Derivatives go through the arithmetic (plain array operations, so jvp, vjp, vmap and
+# checkpointing work like on any jnp code).
+
+
+def gauss_jordan(a, b, pivoting: bool = True):
+    """x = a^-1 b for a batch of small systems, by Gauss-Jordan elimination.
+
+    Args:
+      a: (..., n, n) non-singular matrices (n static, small).
+      b: (..., n, k) right-hand sides.
+      pivoting: swap the row with the largest |entry| of column j (among rows >= j) to
+        position j before eliminating column j (partial pivoting, for general a); without
+        it (symmetric positive-definite a) every pivot is positive and no row moves.
+    Returns:
+      x (..., n, k).
+
+    One elimination step per column clears the column above and below the pivot at once,
+    so the n steps are all the sequential work (no back-substitution pass).
+    """
+    n = a.shape[-1]
+    m = jnp.concatenate([a, b], axis=-1)  # (..., n, n + k)
+    rows = jnp.arange(n)
+    for j in range(n):
+        e_j = (rows == j).astype(m.dtype)
+        if pivoting and j < n - 1:
+            candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
+            pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
+            row_p = jnp.einsum("...i,...ij->...j", pick, m)
+            m = m + (e_j - pick)[..., :, None] * (row_p - m[..., j, :])[..., None, :]
+        pivot_row = m[..., j, :] / m[..., j, j][..., None]
+        # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.
+        m = m - (m[..., :, j] - e_j)[..., :, None] * pivot_row[..., None, :]
+    return m[..., :, n:]
+
+
+def _blocks(a, n_blocks: int):
+    """(N, N) -> (n_blocks, n_blocks, N / n_blocks, N / n_blocks) view of a matrix's blocks."""
+    size = a.shape[-1] // n_blocks
+    return a.reshape(n_blocks, size, n_blocks, size).swapaxes(1, 2)
+
+
+def solve_block_lower_bidiagonal_transpose(jac, f):
+    """tau with jac^T tau = f, for the brace's leg Jacobian (18, 18): block lower-bidiagonal
+    in 6 x 6 blocks (legs of SGP k over the coordinates of rings k-1 and k).
+
+    Args:
+      jac: (18, 18) J = d leg_lengths / dq (only its diagonal and sub-diagonal blocks are read).
+      f: (18,) generalised force (N, N m).
+    Returns:
+      tau (18,) leg forces (N).
+
+    Block row k of J^T tau = f reads J_kk^T tau_k + J_{k+1,k}^T tau_{k+1} = f_k: one batched
+    pivoted Gauss-Jordan gives J_kk^-T [f_k | J_{k+1,k}^T] for every k, then tau follows from
+    the last platform down (two 6 x 6 mat-vecs).
+    """
+    blocks = _blocks(jac, 3)  # [leg block, q block]
+    diag_t = jnp.swapaxes(blocks[jnp.arange(3), jnp.arange(3)], -1, -2)  # (3, 6, 6) J_kk^T
+    sub_t = jnp.swapaxes(blocks[jnp.arange(1, 3), jnp.arange(2)], -1, -2)  # (2, 6, 6) J_{k+1,k}^T
+    coupling = jnp.concatenate([sub_t, jnp.zeros_like(sub_t[:1])])  # (3, 6, 6)
+    rhs = jnp.concatenate([f.reshape(3, 6, 1), coupling], axis=-1)  # (3, 6, 7)
+    x = gauss_jordan(diag_t, rhs, pivoting=True)
+    y, z = x[..., 0], x[..., 1:]  # tau_k = y_k - z_k tau_{k+1}
+    tau3 = y[2]
+    tau2 = y[1] - z[1] @ tau3
+    tau1 = y[0] - z[0] @ tau2
+    return jnp.concatenate([tau1, tau2, tau3])
+
+
+def solve_block_tridiagonal_spd(a, b):
+    """x with a x = b for a symmetric positive-definite, block-tridiagonal a (18, 18) in
+    3 x 3 blocks of 6 x 6 (the brace's mass matrix plus the torso's); b (18,).
+
+    The outer rings are eliminated first, both in one batched Gauss-Jordan
+    (a_kk^-1 [a_k2 | b_k], k = 1, 3), leaving the 6 x 6 Schur complement of the middle
+    ring, S = a_22 - a_21 a_11^-1 a_12 - a_23 a_33^-1 a_32 (SPD), then one more.
+    No pivoting: positive pivots throughout, as for a Cholesky factorisation.
+    """
+    blocks = _blocks(a, 3)
+    bb = b.reshape(3, 6)
+    outer = jnp.stack([blocks[0, 0], blocks[2, 2]])  # (2, 6, 6)
+    couple = jnp.stack([blocks[0, 1], blocks[2, 1]])  # (2, 6, 6) a_12, a_32
+    rhs = jnp.concatenate([couple, jnp.stack([bb[0], bb[2]])[..., None]], axis=-1)
+    x = gauss_jordan(outer, rhs, pivoting=False)
+    xc, y = x[..., :6], x[..., 6]  # a_kk^-1 a_k2, a_kk^-1 b_k
+    back = jnp.stack([blocks[1, 0], blocks[1, 2]])  # a_21, a_23
+    schur = blocks[1, 1] - jnp.einsum("kij,kjl->il", back, xc)
+    r = bb[1] - jnp.einsum("kij,kj->i", back, y)
+    x2 = gauss_jordan(schur, r[:, None], pivoting=False)[:, 0]
+    x13 = y - xc @ x2
+    return jnp.concatenate([x13[0], x2, x13[1]])

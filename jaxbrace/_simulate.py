@@ -41,10 +41,8 @@ from ._control import (
     idc_generalized_force,
     npic_desired_force,
 )
-from ._eom import DynamicsTerms, dynamics_terms, forward_dynamics_from_terms
+from ._eom import DynamicsTerms, actuator_forces_from_terms, dynamics_terms, forward_dynamics_from_terms
 from ._integrate import step as plant_step
-from ._kinematics import leg_lengths
-from ._linalg import solve
 from ._rls import RLSState, rls_init, rls_update
 from ._torso import torso_wrench
 from ._trajectory import cubic_trajectory
@@ -206,7 +204,7 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
     # 5. inner loop
     terms = dynamics_terms(brace, q, qd)
     f_tau = idc_generalized_force(ctrl, terms.mass, terms.bias, q, qd, q_ref, qd_ref, qdd_ref, filtered)
-    tau = solve(terms.jacobian.T, f_tau)
+    tau = actuator_forces_from_terms(terms, f_tau)
     info = ControlInfo(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
                        force=force, theta_hat=rls.theta)
     return info, ControllerState(qd, e_dot, filtered, admittance, rls)
@@ -250,7 +248,7 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
     sane = (jnp.max(jnp.abs(q_rings[:, :3])) < _MAX_TRANSLATION) & (
         jnp.max(jnp.abs(q_rings[:, 3:])) < _MAX_ROTATION)
     diverged = ~(finite & sane) | (carry.status == STATUS_DIVERGED)
-    stroke = jnp.max(jnp.abs(leg_lengths(brace, q) - brace.home_lengths))
+    stroke = jnp.max(jnp.abs(info.terms.lengths - brace.home_lengths))
     tau_abs = jnp.max(jnp.abs(tau))
     over_limit = (stroke > jnp.min(brace.stroke)) | (tau_abs > jnp.min(brace.max_force))
     status = jnp.where(diverged, STATUS_DIVERGED,
