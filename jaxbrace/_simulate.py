@@ -149,8 +149,20 @@ def controller_init(params: SimParams, scenario: Scenario) -> ControllerState:
     )
 
 
-def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerState, q, qd, k):
+def force_noise(scenario: Scenario, k):
+    """(3,) unit white noise of the x-force sensor at period k (scaled by force_noise_std).
+
+    A pure function of (seed, k): `simulate_trajectory` draws all periods at once before
+    its scan (the same numbers; threefry inside the scan body is two nested while loops per
+    step on CPU), `controller_step` draws one when called alone."""
+    return jax.random.normal(jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (3,))
+
+
+def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerState, q, qd, k,
+                    noise=None):
     """One control period k from the measured state (q, qd): returns (ControlInfo, ControllerState).
+
+    `noise` (3,): force_noise(scenario, k) if already drawn (None: drawn here).
 
     The measured torso wrench is the torso model at (q, qd) with the acceleration of the
     previous period, (qd - qd_prev) / dt (what a sampled force sensor sees; it avoids an
@@ -168,8 +180,9 @@ def controller_step(params: SimParams, scenario: Scenario, cstate: ControllerSta
     # that size on the torque channels, fed forward by the IDC against its weak
     # rotational gains, makes the rotations random-walk away).
     wrench = torso_wrench(torso, q, qd, qdd_prev)
-    noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * jax.random.normal(
-        jax.random.fold_in(jax.random.PRNGKey(scenario.seed), k), (3,)))
+    if noise is None:
+        noise = force_noise(scenario, k)
+    noise = jnp.zeros(18).at[x_idx].set(ctrl.force_noise_std * noise)
     filtered = cstate.force_filtered + ctrl.force_filter_alpha * (wrench + noise - cstate.force_filtered)
     force = filtered[x_idx]
 
@@ -227,11 +240,11 @@ def make_policy(params: SimParams, scenario: Scenario):
     return controller_init(params, scenario), policy
 
 
-def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
+def _period(params: SimParams, scenario: Scenario, carry: LoopState, k, noise=None):
     brace, torso, _ = params
     dt = scenario.dt
     q, qd = carry.mech
-    info, cstate = controller_step(params, scenario, carry.controller, q, qd, k)
+    info, cstate = controller_step(params, scenario, carry.controller, q, qd, k, noise)
     tau = info.tau
 
     # 6. plant
@@ -283,12 +296,15 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
     _check_scenario(scenario)
 
-    def body(carry, k):
-        return _period(params, scenario, carry, k)
+    def body(carry, xs):
+        k, noise = xs
+        return _period(params, scenario, carry, k, noise)
 
     if scenario.remat:
         body = jax.checkpoint(body)
-    _, traj = jax.lax.scan(body, initial_state(params, scenario), jnp.arange(scenario.n_steps))
+    ks = jnp.arange(scenario.n_steps)
+    noise = jax.vmap(lambda k: force_noise(scenario, k))(ks)
+    _, traj = jax.lax.scan(body, initial_state(params, scenario), (ks, noise))
     return traj
 
 

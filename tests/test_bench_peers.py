@@ -1,0 +1,29 @@
+"""The benchmark's NumPy peer is the same model and controller as the JAX rollout."""
+
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from jaxbrace.experiments.peers import numpy_loop
+
+
+def test_numpy_peer_reproduces_the_jax_rollout():
+    """NPIC (gain set 1) runs every part: RLS, NPIC wrench, admittance, IDC, plant."""
+    base = jb.load_params()
+    _, sets, _ = jb.load_controller()
+    params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
+    n = 200
+    sc = jb.load_scenario(controller="npic")._replace(n_steps=n, record_full=True)
+    traj, _ = jb.simulate(params, sc)
+    xs, forces, thetas, taus, qs = numpy_loop.rollout(*numpy_loop.pack(params, sc), n)
+    for ours, ref in [(xs, traj.x), (forces, traj.force), (thetas, traj.theta_hat),
+                      (taus, traj.full[3]), (qs, traj.full[0])]:
+        ref = np.asarray(ref)
+        assert np.max(np.abs(ours - ref)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_numpy_peer_rejects_what_it_does_not_model():
+    params = jb.load_params()
+    sc = jb.load_scenario()
+    with pytest.raises(ValueError, match="Euler"):
+        numpy_loop.pack(params, sc._replace(integrator="rk4"))
