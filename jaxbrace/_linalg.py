@@ -107,6 +107,16 @@ def solve_spd(a, b):
 # checkpointing work like on any jnp code).
 
 
+def mv(a, x):
+    """(..., n, k) @ (..., k) -> (..., n)."""
+    return jnp.einsum("...ij,...j->...i", a, x)
+
+
+def mm(a, b):
+    """(..., n, k) @ (..., k, m) -> (..., n, m)."""
+    return jnp.matmul(a, b)
+
+
 def gauss_jordan(a, b, pivoting: bool = True):
     """x = a^-1 b for a batch of small systems, by Gauss-Jordan elimination.
 
@@ -144,6 +154,35 @@ def _blocks(a, n_blocks: int):
     return a.reshape(n_blocks, size, n_blocks, size).swapaxes(1, 2)
 
 
+def _jt_back_substitution(jac, f):
+    blocks = _blocks(jac, 3)  # [leg block, q block]
+    diag_t = jnp.swapaxes(blocks[jnp.arange(3), jnp.arange(3)], -1, -2)  # (3, 6, 6) J_kk^T
+    sub_t = jnp.swapaxes(blocks[jnp.arange(1, 3), jnp.arange(2)], -1, -2)  # (2, 6, 6) J_{k+1,k}^T
+    coupling = jnp.concatenate([sub_t, jnp.zeros_like(sub_t[:1])])  # (3, 6, 6)
+    rhs = jnp.concatenate([f.reshape(3, 6, 1), coupling], axis=-1)  # (3, 6, 7)
+    x = gauss_jordan(diag_t, rhs, pivoting=True)
+    y, z = x[..., 0], x[..., 1:]  # tau_k = y_k - z_k tau_{k+1}
+    tau3 = y[2]
+    tau2 = y[1] - mv(z[1], tau3)
+    tau1 = y[0] - mv(z[0], tau2)
+    return jnp.concatenate([tau1, tau2, tau3])
+
+
+def _j_forward_substitution(jac, g):
+    """x with jac x = g (block lower-bidiagonal jac): J_kk x_k = g_k - J_{k,k-1} x_{k-1}."""
+    blocks = _blocks(jac, 3)
+    diag = blocks[jnp.arange(3), jnp.arange(3)]  # (3, 6, 6)
+    sub = blocks[jnp.arange(1, 3), jnp.arange(2)]  # (2, 6, 6) J_{k,k-1}, k = 1, 2
+    coupling = jnp.concatenate([jnp.zeros_like(sub[:1]), sub])  # (3, 6, 6)
+    rhs = jnp.concatenate([g.reshape(3, 6, 1), coupling], axis=-1)
+    x = gauss_jordan(diag, rhs, pivoting=True)
+    y, z = x[..., 0], x[..., 1:]  # x_k = y_k - z_k x_{k-1}
+    x1 = y[0]
+    x2 = y[1] - mv(z[1], x1)
+    x3 = y[2] - mv(z[2], x2)
+    return jnp.concatenate([x1, x2, x3])
+
+
 def solve_block_lower_bidiagonal_transpose(jac, f):
     """tau with jac^T tau = f, for the brace's leg Jacobian (18, 18): block lower-bidiagonal
     in 6 x 6 blocks (legs of SGP k over the coordinates of rings k-1 and k).
@@ -156,19 +195,32 @@ def solve_block_lower_bidiagonal_transpose(jac, f):
 
     Block row k of J^T tau = f reads J_kk^T tau_k + J_{k+1,k}^T tau_{k+1} = f_k: one batched
     pivoted Gauss-Jordan gives J_kk^-T [f_k | J_{k+1,k}^T] for every k, then tau follows from
-    the last platform down (two 6 x 6 mat-vecs).
+    the last platform down (two 6 x 6 mat-vecs). Derivatives by implicit differentiation
+    (`lax.custom_linear_solve`, as `solve`): the transposed system J x = g is the same
+    elimination run forwards.
     """
-    blocks = _blocks(jac, 3)  # [leg block, q block]
-    diag_t = jnp.swapaxes(blocks[jnp.arange(3), jnp.arange(3)], -1, -2)  # (3, 6, 6) J_kk^T
-    sub_t = jnp.swapaxes(blocks[jnp.arange(1, 3), jnp.arange(2)], -1, -2)  # (2, 6, 6) J_{k+1,k}^T
-    coupling = jnp.concatenate([sub_t, jnp.zeros_like(sub_t[:1])])  # (3, 6, 6)
-    rhs = jnp.concatenate([f.reshape(3, 6, 1), coupling], axis=-1)  # (3, 6, 7)
-    x = gauss_jordan(diag_t, rhs, pivoting=True)
-    y, z = x[..., 0], x[..., 1:]  # tau_k = y_k - z_k tau_{k+1}
-    tau3 = y[2]
-    tau2 = y[1] - z[1] @ tau3
-    tau1 = y[0] - z[0] @ tau2
-    return jnp.concatenate([tau1, tau2, tau3])
+    jac, f = jnp.asarray(jac), jnp.asarray(f)
+    fixed = jax.lax.stop_gradient(jac)
+    return jax.lax.custom_linear_solve(
+        lambda x: mv(jac.T, x), f,
+        solve=lambda _, v: _jt_back_substitution(fixed, v),
+        transpose_solve=lambda _, v: _j_forward_substitution(fixed, v))
+
+
+def _tridiagonal_elimination(a, b):
+    blocks = _blocks(a, 3)
+    bb = b.reshape(3, 6)
+    outer = jnp.stack([blocks[0, 0], blocks[2, 2]])  # (2, 6, 6)
+    couple = jnp.stack([blocks[0, 1], blocks[2, 1]])  # (2, 6, 6) a_12, a_32
+    rhs = jnp.concatenate([couple, jnp.stack([bb[0], bb[2]])[..., None]], axis=-1)
+    x = gauss_jordan(outer, rhs, pivoting=False)
+    xc, y = x[..., :6], x[..., 6]  # a_kk^-1 a_k2, a_kk^-1 b_k
+    back = jnp.stack([blocks[1, 0], blocks[1, 2]])  # a_21, a_23
+    schur = blocks[1, 1] - jnp.sum(mm(back, xc), axis=0)
+    r = bb[1] - jnp.sum(mv(back, y), axis=0)
+    x2 = gauss_jordan(schur, r[:, None], pivoting=False)[:, 0]
+    x13 = y - mv(xc, x2)
+    return jnp.concatenate([x13[0], x2, x13[1]])
 
 
 def solve_block_tridiagonal_spd(a, b):
@@ -179,17 +231,9 @@ def solve_block_tridiagonal_spd(a, b):
     (a_kk^-1 [a_k2 | b_k], k = 1, 3), leaving the 6 x 6 Schur complement of the middle
     ring, S = a_22 - a_21 a_11^-1 a_12 - a_23 a_33^-1 a_32 (SPD), then one more.
     No pivoting: positive pivots throughout, as for a Cholesky factorisation.
+    Derivatives by implicit differentiation (`lax.custom_linear_solve`, symmetric).
     """
-    blocks = _blocks(a, 3)
-    bb = b.reshape(3, 6)
-    outer = jnp.stack([blocks[0, 0], blocks[2, 2]])  # (2, 6, 6)
-    couple = jnp.stack([blocks[0, 1], blocks[2, 1]])  # (2, 6, 6) a_12, a_32
-    rhs = jnp.concatenate([couple, jnp.stack([bb[0], bb[2]])[..., None]], axis=-1)
-    x = gauss_jordan(outer, rhs, pivoting=False)
-    xc, y = x[..., :6], x[..., 6]  # a_kk^-1 a_k2, a_kk^-1 b_k
-    back = jnp.stack([blocks[1, 0], blocks[1, 2]])  # a_21, a_23
-    schur = blocks[1, 1] - jnp.einsum("kij,kjl->il", back, xc)
-    r = bb[1] - jnp.einsum("kij,kj->i", back, y)
-    x2 = gauss_jordan(schur, r[:, None], pivoting=False)[:, 0]
-    x13 = y - xc @ x2
-    return jnp.concatenate([x13[0], x2, x13[1]])
+    a, b = jnp.asarray(a), jnp.asarray(b)
+    fixed = jax.lax.stop_gradient(a)
+    return jax.lax.custom_linear_solve(
+        lambda x: mv(a, x), b, solve=lambda _, v: _tridiagonal_elimination(fixed, v), symmetric=True)

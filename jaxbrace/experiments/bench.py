@@ -1,0 +1,572 @@
+"""`jaxbrace bench`: the cost of a closed-loop step, beside its peers, in one run (issue 11).
+
+    python -m jaxbrace.experiments.bench [--out results] [--quick] [--devices N]
+
+Writes <out>/bench/bench.json, <out>/bench/README.md and <out>/bench/bench.png. Every
+number in them is measured by the run that writes them (medians after a warm-up; compile
+times are the first call's lower + compile). The scenario is the paper's: NPIC with gain
+set 1, semi-implicit Euler, dt = 1 ms, full model with limb masses; the MuJoCo peers step
+the project's own twin (`twin.build_model(twin.massless_limbs(brace), torso)`: massless
+legs, so a little less work than our model).
+
+What is measured:
+ 1. one rollout: us per step, compile time, XLA ops of the compiled scan body;
+ 2. batches of patients (torso stiffness and damping spread) on all XLA CPU devices
+    (`jb.use_cpu_devices`, `jb.shard_batch`): patient-steps per second, wall time per
+    patient-step, XLA's buffer estimate per call;
+ 3. gradients of a position loss wrt the 9 NPIC gains: reverse mode with and without
+    checkpointing (`Scenario.remat`), forward mode, as multiples of one forward rollout;
+ 4. peers: NumPy loop, Numba, MuJoCo C open loop (Euler, RK4), MuJoCo C closed loop driven
+    by the JAX policy (`jb.make_policy` + `twin.mujoco_closed_loop`), MJX single and batched;
+ 5. the limit: flops of one period (XLA's cost analysis), the fraction of a single core's
+    measured dgemm rate that the single and batched runs reach.
+"""
+
+import argparse
+import datetime
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+# Sizes: (full, quick).
+SIZES = dict(
+    single_steps=(10_000, 2_000),
+    batch=((100, 4_000), (1_000, 4_000), (10_000, 300)),
+    batch_quick=((100, 500), (1_000, 500)),
+    grad_steps=(2_000, 500),
+    memory_patients_steps=(16, 3_000),
+    numpy_steps=(300, 50),
+    numba_steps=(5_000, 0),  # 0: skipped (its compile alone takes ~1 min)
+    mujoco_steps=(20_000, 5_000),
+    mujoco_closed_steps=(1_000, 200),
+    mjx_steps=(500, 100),
+    mjx_batch=(64, 16),
+)
+CHUNK_PER_DEVICE = 50  # patients per device per compiled call (larger batches ran slower here)
+
+
+def _median_time(fn, repeats=3):
+    """Median wall time (s) of fn() over `repeats` calls (fn blocks on its result)."""
+    ts = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def _compile(jitted, *args):
+    """(compiled, seconds) of jitted.lower(*args).compile()."""
+    t = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    return compiled, time.perf_counter() - t
+
+
+def _memory_bytes(compiled):
+    """XLA's buffer assignment of one call: arguments + outputs + temporaries (bytes)."""
+    try:
+        m = compiled.memory_analysis()
+        return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes)
+    except Exception:  # not every backend reports it
+        return None
+
+
+_KERNEL_FREE = {"get-tuple-element", "bitcast", "constant", "tuple", "parameter"}
+
+
+def scan_body_op_count(hlo_text: str) -> dict:
+    """XLA operations executed per step of the longest while loop (the rollout's scan).
+
+    Counts the instructions of the loop body that do work (not get-tuple-element, bitcast,
+    constant, tuple, parameter); a while loop nested in the body counts with its body's
+    ops times its known trip count.
+    """
+    comps, cur = {}, None
+    for line in hlo_text.splitlines():
+        m = re.match(r"^(?:ENTRY )?%?([\w.\-]+) .*\{$", line)
+        if m and not line.startswith(" "):
+            cur = comps.setdefault(m.group(1), [])
+        elif cur is not None and line.startswith("  "):
+            cur.append(line)
+
+    def ops(name, seen=()):
+        counts = {}
+        for line in comps.get(name, []):
+            m = re.search(r"= \S+ ([\w\-]+)\(", line)
+            if not m or m.group(1) in _KERNEL_FREE:
+                continue
+            op = m.group(1)
+            counts[op] = counts.get(op, 0) + 1
+            if op == "while" and name not in seen:
+                body = re.search(r"body=%?([\w.\-]+)", line).group(1)
+                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+                n = int(trips.group(1)) if trips else 1
+                for k, v in ops(body, seen + (name,)).items():
+                    counts[k] = counts.get(k, 0) + n * v
+        return counts
+
+    whiles = [(re.search(r"body=%?([\w.\-]+)", l).group(1), l)
+              for ls in comps.values() for l in ls if " while(" in l]
+    if not whiles:
+        return {"total": 0}
+    body = max(whiles, key=lambda w: len(comps.get(w[0], [])))[0]
+    counts = ops(body)
+    return {"total": int(sum(counts.values())), **dict(sorted(counts.items(), key=lambda x: -x[1]))}
+
+
+def _dgemm_rate_one_core(n=1024):
+    """Flops/s of a float64 n x n matmul (NumPy's BLAS) in a child pinned to one thread."""
+    code = ("import numpy as np, time\n"
+            f"a = np.random.rand({n}, {n}); b = np.random.rand({n}, {n}); a @ b\n"
+            "ts = []\n"
+            "for _ in range(5):\n"
+            "    t = time.perf_counter(); a @ b; ts.append(time.perf_counter() - t)\n"
+            f"print(2 * {n}**3 / min(ts))\n")
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)
+    return float(out.stdout.strip())
+
+
+def _machine():
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return dict(cpu=cpu, cores=os.cpu_count(), platform=platform.platform(),
+                python=platform.python_version(), load_avg_1min_at_start=os.getloadavg()[0])
+
+
+def _versions():
+    import importlib.metadata as md
+
+    out = {}
+    for pkg in ("jax", "jaxlib", "numpy", "mujoco", "mujoco-mjx", "numba"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def _patients(base_torso, n, seed=0):
+    """Torsos of n patients: stiffness and damping x lognormal(0, 0.2), shapes (n, 3, 6)."""
+    import jax.numpy as jnp
+
+    rng = np.random.default_rng(seed)
+    k = np.exp(rng.normal(0.0, 0.2, size=(n, 1, 1)))
+    c = np.exp(rng.normal(0.0, 0.2, size=(n, 1, 1)))
+    return base_torso._replace(
+        stiffness=jnp.asarray(np.asarray(base_torso.stiffness)[None] * k),
+        damping=jnp.asarray(np.asarray(base_torso.damping)[None] * c),
+        mass=jnp.broadcast_to(base_torso.mass, (n, 3, 6)),
+        rest_pose=jnp.broadcast_to(base_torso.rest_pose, (n, 18)),
+    )
+
+
+def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
+    """Run every measurement; write <out_root>/bench/{bench.json, README.md, bench.png}.
+
+    `devices`: XLA CPU devices for the batched part (default one per core); must run
+    before any JAX computation in the process. Returns the dict written to bench.json.
+    """
+    import jaxbrace as jb
+
+    n_devices = jb.use_cpu_devices(devices)
+    import jax
+    import jax.numpy as jnp
+
+    from .. import twin
+    from .._simulate import _period, initial_state
+    from .peers import numba_loop, numpy_loop
+
+    pick = 1 if quick else 0
+    size = {k: (v[pick] if isinstance(v, tuple) and len(v) == 2 and not isinstance(v[0], tuple)
+                else v) for k, v in SIZES.items()}
+    batches = SIZES["batch_quick"] if quick else SIZES["batch"]
+    t_start = time.perf_counter()
+    res = dict(date_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+               quick=bool(quick), xla_cpu_devices=n_devices, machine=_machine(), versions=_versions(),
+               scenario="NPIC, gain set 1, semi-implicit Euler, dt = 1 ms, full model with limb masses")
+
+    base = jb.load_params()
+    _, sets, _ = jb.load_controller()
+    params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
+    sc0 = jb.load_scenario(controller="npic")
+    dt = sc0.dt
+
+    # 1. one rollout ------------------------------------------------------------------
+    n1 = size["single_steps"]
+    sc1 = sc0._replace(n_steps=n1)
+    roll = jax.jit(lambda p: jb.simulate(p, sc1)[1].position_mpe)
+    compiled, compile_s = _compile(roll, params)
+    jax.block_until_ready(compiled(params))
+    run_s = _median_time(lambda: jax.block_until_ready(compiled(params)))
+    single_us = 1e6 * run_s / n1
+    res["single"] = dict(n_steps=n1, us_per_step=single_us, compile_s=compile_s,
+                         scan_body_ops=scan_body_op_count(compiled.as_text()))
+    log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
+        f"{res['single']['scan_body_ops']['total']} XLA ops per step")
+
+    # 5a. flops of one period (controller + plant)
+    carry0 = initial_state(params, sc1)
+    period = jax.jit(lambda p, c: _period(p, sc1, c, jnp.asarray(1))[0])
+    cost = period.lower(params, carry0).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    flops = float(cost.get("flops", float("nan")))
+    peak = _dgemm_rate_one_core()
+    res["limit"] = dict(flops_per_step=flops, dgemm_flops_per_s_one_core=peak,
+                        single_fraction_of_core_peak=flops / (single_us * 1e-6) / peak)
+
+    # 2. batches --------------------------------------------------------------------
+    res["batched"] = []
+
+    def metrics_of(torsos, sc):
+        return jb.simulate(params._replace(torso=torsos), sc)[1].position_mpe
+
+    for n_pat, n_steps in batches:
+        sc = sc0._replace(n_steps=n_steps)
+        chunk = min(n_pat // n_devices, CHUNK_PER_DEVICE) * n_devices
+        fn = jax.jit(jax.vmap(lambda t: metrics_of(t, sc)))
+        torsos = _patients(base.torso, n_pat)
+        chunks = [jax.tree.map(lambda a: a[i:i + chunk], torsos) for i in range(0, n_pat, chunk)]
+        chunks = [jb.shard_batch(c) for c in chunks if jax.tree.leaves(c)[0].shape[0] == chunk]
+        compiled, comp_s = _compile(fn, chunks[0])
+        jax.block_until_ready(compiled(chunks[0]))  # warm-up
+
+        def run_all():
+            outs = [compiled(c) for c in chunks]
+            return [np.asarray(o) for o in outs]
+
+        wall = _median_time(run_all, repeats=1 if n_pat * n_steps > 2e6 else 3)
+        done = len(chunks) * chunk
+        entry = dict(patients=done, n_steps=n_steps, chunk=chunk, compile_s=comp_s, wall_s=wall,
+                     patient_steps_per_s=done * n_steps / wall,
+                     us_per_patient_step=1e6 * wall / (done * n_steps),
+                     xla_bytes_per_call=_memory_bytes(compiled))
+        res["batched"].append(entry)
+        log(f"batched {done} x {n_steps}: {entry['patient_steps_per_s']:.0f} patient-steps/s, "
+            f"{entry['us_per_patient_step']:.2f} us per patient-step, wall {wall:.1f} s")
+    best = max(res["batched"], key=lambda e: e["patient_steps_per_s"])
+    res["limit"]["batched_fraction_of_core_peak"] = (
+        flops * best["patient_steps_per_s"] / (peak * n_devices))
+
+    # 3. gradients ------------------------------------------------------------------
+    ng = size["grad_steps"]
+    gains0 = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
+
+    def loss(gains, sc, torso=None):
+        c = params.controller._replace(k1=gains[0], k2=gains[1], k3=gains[2])
+        p = params._replace(controller=c, torso=params.torso if torso is None else torso)
+        return jnp.mean(jb.simulate(p, sc)[1].position_mpe)
+
+    scg = sc0._replace(n_steps=ng)
+    fwd = jax.jit(lambda g: loss(g, scg))
+    fwd_c, fwd_compile = _compile(fwd, gains0)
+    jax.block_until_ready(fwd_c(gains0))
+    fwd_s = _median_time(lambda: jax.block_until_ready(fwd_c(gains0)))
+    res["gradients"] = dict(n_steps=ng, forward_s=fwd_s, forward_compile_s=fwd_compile, modes={})
+    modes = {
+        "reverse, checkpointed": jax.jit(jax.grad(lambda g: loss(g, scg._replace(remat=True)))),
+        "reverse, no checkpoint": jax.jit(jax.grad(lambda g: loss(g, scg))),
+        "forward (9 tangents)": jax.jit(jax.jacfwd(lambda g: loss(g, scg))),
+    }
+    if quick:
+        modes = {"reverse, checkpointed": modes["reverse, checkpointed"]}
+    for name, fn in modes.items():
+        c, comp_s = _compile(fn, gains0)
+        g = np.asarray(c(gains0))
+        t = _median_time(lambda: jax.block_until_ready(c(gains0)))
+        res["gradients"]["modes"][name] = dict(
+            s=t, multiple_of_forward=t / fwd_s, compile_s=comp_s, xla_bytes=_memory_bytes(c),
+            finite=bool(np.all(np.isfinite(g))))
+        log(f"gradient {name}: {t / fwd_s:.2f} x forward, compile {comp_s:.1f} s")
+    if not quick:
+        n_pat, n_steps = size["memory_patients_steps"]
+        scm = sc0._replace(n_steps=n_steps, remat=True)
+        torsos = _patients(base.torso, n_pat, seed=1)
+        batch_grad = jax.jit(jax.grad(lambda g: jnp.mean(jax.vmap(lambda t: loss(g, scm, t))(torsos))))
+        c, comp_s = _compile(batch_grad, gains0)
+        res["gradients"]["memory"] = dict(patients=n_pat, n_steps=n_steps, compile_s=comp_s,
+                                          xla_bytes=_memory_bytes(c))
+
+    # 4. peers ----------------------------------------------------------------------
+    peers = {}
+    nn = size["numpy_steps"]
+    packed = numpy_loop.pack(params, sc0)
+    t = time.perf_counter()
+    numpy_loop.rollout(*packed, nn)
+    peers["numpy loop"] = dict(n_steps=nn, us_per_step=1e6 * (time.perf_counter() - t) / nn)
+    log(f"numpy loop: {peers['numpy loop']['us_per_step']:.0f} us/step")
+    nb = size["numba_steps"]
+    if nb and numba_loop.available():
+        t = time.perf_counter()
+        numba_loop.rollout(*packed, 2)
+        comp_s = time.perf_counter() - t
+        run = _median_time(lambda: numba_loop.rollout(*packed, nb))
+        peers["numba"] = dict(n_steps=nb, us_per_step=1e6 * run / nb, compile_s=comp_s)
+        log(f"numba: {peers['numba']['us_per_step']:.1f} us/step (compile {comp_s:.0f} s)")
+    else:
+        peers["numba"] = dict(skipped="quick mode" if not nb else "numba not installed")
+
+    import mujoco
+
+    brace_ml = twin.massless_limbs(base.brace)
+    tau_hold = np.asarray(jb.inverse_dynamics(brace_ml, base.torso, jnp.zeros(18), jnp.zeros(18),
+                                              jnp.zeros(18)))
+    nm = size["mujoco_steps"]
+    for integrator in ("Euler", "RK4"):
+        model = twin.build_model(brace_ml, base.torso, timestep=dt, integrator=integrator)
+        data = mujoco.MjData(model)
+        data.ctrl[:] = tau_hold
+
+        def loop():
+            mujoco.mj_resetData(model, data)
+            data.ctrl[:] = tau_hold
+            for _ in range(nm):
+                mujoco.mj_step(model, data)
+
+        loop()
+        peers[f"mujoco C open loop ({integrator})"] = dict(
+            n_steps=nm, us_per_step=1e6 * _median_time(loop) / nm)
+    log(f"mujoco C open loop: {peers['mujoco C open loop (Euler)']['us_per_step']:.2f} us/step (Euler)")
+
+    params_ml = params._replace(brace=brace_ml)
+    nc = size["mujoco_closed_steps"]
+    init, policy = jb.make_policy(params_ml, sc0._replace(n_steps=nc))
+    state0 = jb.State(np.zeros(18), np.zeros(18))
+    model = twin.build_model(brace_ml, base.torso, timestep=dt, integrator="Euler")
+    twin.mujoco_closed_loop(brace_ml, base.torso, policy, state0, 2, dt, torso_mode="step",
+                            model=model, policy_state=init)  # compile
+    t = time.perf_counter()
+    twin.mujoco_closed_loop(brace_ml, base.torso, policy, state0, nc, dt, torso_mode="step",
+                            model=model, policy_state=init)
+    peers["mujoco C closed loop, JAX policy"] = dict(
+        n_steps=nc, us_per_step=1e6 * (time.perf_counter() - t) / nc,
+        note="Euler; torso wrench set once per step (torso_mode='step'); one jitted policy call per step")
+
+    from mujoco import mjx
+
+    m = mjx.put_model(twin.build_model(brace_ml, base.torso, timestep=dt, integrator="Euler"))
+    nx = size["mjx_steps"]
+    taus = jnp.broadcast_to(jnp.asarray(tau_hold), (nx, 18))
+    s0 = jb.State(jnp.zeros(18), jnp.zeros(18))
+    single = jax.jit(lambda tt: twin.mjx_rollout(m, brace_ml, base.torso, s0, tt, torso_mode="step").q)
+    c, comp_s = _compile(single, taus)
+    jax.block_until_ready(c(taus))
+    peers["mjx single"] = dict(n_steps=nx, compile_s=comp_s,
+                               us_per_step=1e6 * _median_time(lambda: jax.block_until_ready(c(taus))) / nx)
+    nbx = size["mjx_batch"] // n_devices * n_devices
+    stiff = _patients(base.torso, nbx).stiffness
+    sharding = jb.batch_sharding(nbx)
+    if sharding is not None:  # the model's arrays replicated on every device of the batch
+        replicated = jax.sharding.NamedSharding(sharding.mesh, jax.sharding.PartitionSpec())
+        m = jax.tree.map(lambda a: jax.device_put(a, replicated) if isinstance(a, jax.Array) else a, m)
+        stiff = jax.device_put(stiff, sharding)
+    t = time.perf_counter()
+    jax.block_until_ready(twin.mjx_batched_rollout(m, brace_ml, base.torso, stiff, s0, taus, torso_mode="step").q)
+    comp_s = time.perf_counter() - t
+    wall = _median_time(lambda: jax.block_until_ready(
+        twin.mjx_batched_rollout(m, brace_ml, base.torso, stiff, s0, taus, torso_mode="step").q), repeats=2)
+    peers["mjx batched"] = dict(patients=nbx, n_steps=nx, compile_plus_first_s=comp_s,
+                                us_per_patient_step=1e6 * wall / (nbx * nx),
+                                patient_steps_per_s=nbx * nx / wall)
+    log(f"mjx single {peers['mjx single']['us_per_step']:.1f} us/step; batched "
+        f"{peers['mjx batched']['us_per_patient_step']:.2f} us per patient-step")
+    res["peers"] = peers
+
+    res["targets"] = _targets(res)
+    res["bench_wall_s"] = time.perf_counter() - t_start
+    out = Path(out_root) / "bench"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench.json").write_text(json.dumps(res, indent=1))
+    _plot(res, out / "bench.png")
+    (out / "README.md").write_text(_readme(res))
+    log(f"wrote {out}/bench.json, README.md, bench.png ({res['bench_wall_s']:.0f} s)")
+    return res
+
+
+def _targets(res):
+    """Each target of issue 11 as (value, limit, met) from this run's numbers."""
+    single = res["single"]["us_per_step"]
+    peers = res["peers"]
+    mj = peers["mujoco C open loop (Euler)"]["us_per_step"]
+    t = []
+
+    def add(name, value, limit, sense, unit=""):
+        met = None if value is None else (value <= limit if sense == "<=" else value >= limit)
+        t.append(dict(target=name, value=value, limit=limit, sense=sense, met=met, unit=unit))
+
+    add("single step / MuJoCo C open-loop Euler step", single / mj, 3.0, "<=", "x")
+    add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
+    nb = peers["numba"].get("us_per_step")
+    add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
+    b1000 = [b for b in res["batched"] if b["patients"] == 1000]
+    if b1000:
+        add("batched (1000, all cores) wall per patient-step / MuJoCo C Euler step",
+            b1000[0]["us_per_patient_step"] / mj, 0.5, "<=", "x")
+        if b1000[0]["n_steps"] == 4000:
+            add("Monte Carlo 1000 x 4000 wall", b1000[0]["wall_s"], 12.0, "<=", "s")
+    g = res["gradients"]["modes"]
+    add("reverse-mode gradient (checkpointed) / forward rollout",
+        g["reverse, checkpointed"]["multiple_of_forward"], 3.0, "<=", "x")
+    mem = res["gradients"].get("memory")
+    if mem and mem["xla_bytes"] is not None:
+        add(f"gradient memory, {mem['patients']} patients x {mem['n_steps']} steps (XLA buffers)",
+            mem["xla_bytes"] / 2**30, 1.0, "<", "GiB")
+        t[-1]["met"] = t[-1]["value"] < 1.0
+    add("compile, rollout", res["single"]["compile_s"], 3.0, "<=", "s")
+    add("compile, reverse-mode gradient (checkpointed)", g["reverse, checkpointed"]["compile_s"],
+        8.0, "<=", "s")
+    return t
+
+
+def _plot(res, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [("JAX single rollout", res["single"]["us_per_step"])]
+    for b in res["batched"]:
+        rows.append((f"JAX batched {b['patients']} (per patient)", b["us_per_patient_step"]))
+    for name, p in res["peers"].items():
+        v = p.get("us_per_step", p.get("us_per_patient_step"))
+        if v is not None:
+            rows.append((name + (" (per patient)" if "us_per_patient_step" in p else ""), v))
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(rows) + 1))
+    ax.barh([r[0] for r in rows][::-1], [r[1] for r in rows][::-1],
+            color=["C0" if r[0].startswith("JAX") else "C7" for r in rows][::-1])
+    ax.set_xscale("log")
+    ax.set_xlabel("wall time per (patient-)step (us), log scale")
+    ax.set_title("closed-loop step cost, one run (" + res["date_utc"][:10] + ")", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(v, digits=3):
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _readme(res):
+    s, lim, g = res["single"], res["limit"], res["gradients"]
+    lines = [
+        "# Benchmark: the closed-loop step and its peers",
+        "",
+        f"Written by `python -m jaxbrace.experiments.bench{' --quick' if res['quick'] else ''}` on "
+        f"{res['date_utc']} ({res['bench_wall_s']:.0f} s). Every number below is from that run; "
+        "times are medians after a warm-up, compile times the first lower + compile.",
+        "",
+        f"Machine: {res['machine']['cpu']}, {res['machine']['cores']} cores, "
+        f"{res['xla_cpu_devices']} XLA CPU devices; load average at start "
+        f"{res['machine']['load_avg_1min_at_start']:.2f} (other jobs on the machine slow every "
+        "number here; the ratios are measured side by side). Versions: "
+        + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) + ".",
+        "",
+        f"Scenario: {res['scenario']}.",
+        "",
+        "## Targets (issue 11)",
+        "",
+        "| target | this run | limit | met |",
+        "| --- | --- | --- | --- |",
+    ]
+    for t in res["targets"]:
+        met = "—" if t["met"] is None else ("yes" if t["met"] else "**no**")
+        lines.append(f"| {t['target']} | {_fmt(t['value'])} {t['unit']} | {t['sense']} "
+                     f"{_fmt(t['limit'])} {t['unit']} | {met} |")
+    lines += [
+        "",
+        "## One rollout",
+        "",
+        f"{s['n_steps']} steps: **{s['us_per_step']:.2f} us per step**, compile {s['compile_s']:.2f} s. "
+        f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
+        + ", ".join(f"{k} {v}" for k, v in s["scan_body_ops"].items() if k != "total") + ").",
+        "",
+        f"Flops of one period (controller + plant, XLA cost analysis): {lim['flops_per_step']:.3g}; "
+        f"a single core's float64 dgemm rate here: {lim['dgemm_flops_per_s_one_core'] / 1e9:.2f} GFlop/s. "
+        f"So the single rollout runs at {100 * lim['single_fraction_of_core_peak']:.2f} % of one core's "
+        f"peak and the best batch at {100 * lim['batched_fraction_of_core_peak']:.2f} % of all cores': "
+        "a step is a few hundred tiny operations (6 x 6 blocks), so the per-operation dispatch of "
+        "XLA's CPU runtime, not arithmetic, sets the single-rollout time; batching amortises it.",
+        "",
+        "## Batches of patients (all cores)",
+        "",
+        "| patients | steps | patient-steps/s | us per patient-step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for b in res["batched"]:
+        mib = None if b["xla_bytes_per_call"] is None else b["xla_bytes_per_call"] / 2**20
+        lines.append(f"| {b['patients']} | {b['n_steps']} | {b['patient_steps_per_s']:.0f} | "
+                     f"{b['us_per_patient_step']:.3g} | {b['wall_s']:.2f} | {b['compile_s']:.1f} | {_fmt(mib)} |")
+    lines += [
+        "",
+        f"## Gradients wrt the 9 NPIC gains ({g['n_steps']} steps; forward rollout {g['forward_s']:.3g} s)",
+        "",
+        "| mode | time (s) | x forward | compile (s) | XLA buffers (MiB) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, m in g["modes"].items():
+        mib = None if m["xla_bytes"] is None else m["xla_bytes"] / 2**20
+        lines.append(f"| {name} | {m['s']:.3g} | {m['multiple_of_forward']:.2f} | {m['compile_s']:.1f} | {_fmt(mib)} |")
+    if "memory" in g:
+        mm = g["memory"]
+        lines += ["", f"Checkpointed reverse mode over {mm['patients']} patients x {mm['n_steps']} steps: "
+                  f"XLA buffers {_fmt(None if mm['xla_bytes'] is None else mm['xla_bytes'] / 2**20)} MiB "
+                  f"(compile {mm['compile_s']:.1f} s)."]
+    lines += ["", "## Peers (same model and scenario, same run)", "",
+              "| peer | us per step | steps | notes |", "| --- | --- | --- | --- |"]
+    for name, p in res["peers"].items():
+        if "skipped" in p:
+            lines.append(f"| {name} | — | — | skipped: {p['skipped']} |")
+            continue
+        v = p.get("us_per_step", p.get("us_per_patient_step"))
+        note = p.get("note", "")
+        if "compile_s" in p:
+            note = (note + "; " if note else "") + f"compile {p['compile_s']:.1f} s"
+        if "patients" in p:
+            note = (note + "; " if note else "") + f"{p['patients']} patients, per patient-step"
+        lines.append(f"| {name} | {v:.3g} | {p['n_steps']} | {note} |")
+    lines += [
+        "",
+        "The NumPy and Numba peers live in `jaxbrace/experiments/peers/` (not `benchmarks/`) so "
+        "that `jaxbrace bench` runs after a plain `pip install .`; `tests/test_bench_peers.py` "
+        "checks the NumPy peer against `jb.simulate` to 1e-9. The Numba peer is the same source "
+        "compiled with `numba.njit` (optional dependency: `pip install .[bench]`). The MuJoCo "
+        "peers step the twin with massless legs (`twin.massless_limbs`), so they do less work "
+        "than our model with limb masses; the open-loop loop holds the home-pose static forces.",
+        "",
+        "![bar chart](bench.png)",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m jaxbrace.experiments.bench",
+                                 description="Benchmark the closed-loop step beside its peers.")
+    ap.add_argument("--out", default="results", help="output root (writes <out>/bench/)")
+    ap.add_argument("--quick", action="store_true", help="smaller sizes, no Numba, no 10k batch (~2 min)")
+    ap.add_argument("--devices", type=int, default=None, help="XLA CPU devices (default: one per core)")
+    args = ap.parse_args(argv)
+    run_bench(args.out, quick=args.quick, devices=args.devices,
+              log=lambda s: print(s, file=sys.stderr, flush=True))
+
+
+if __name__ == "__main__":
+    main()
