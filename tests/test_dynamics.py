@@ -136,3 +136,20 @@ def test_check_grads_through_a_rollout_reverse_mode(brace, torso, rng):
 @pytest.mark.slow
 def test_check_grads_through_an_rk4_rollout_both_modes(brace, torso, rng):
     _rollout_gradient_check(brace, torso, rng, "rk4", 20, ["fwd", "rev"])
+
+
+def test_shared_terms_equal_the_separate_functions(brace, rng):
+    """dynamics_terms (one pass, closed-form C qd) is mass_matrix, coriolis_forces +
+    gravity_forces, jacobian and leg_lengths (separate passes, C qd by second-order jvp)."""
+    terms = jax.jit(jb.dynamics_terms, static_argnums=())
+    for _ in range(3):
+        q, qd = _state(rng)
+        qd = 10 * qd  # large velocities, so that C qd is not hidden under G
+        t = terms(brace, q, qd)
+        np.testing.assert_allclose(t.mass, jb.mass_matrix(brace, q), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(t.bias - terms(brace, q, 0 * qd).bias,
+                                   jb.coriolis_forces(brace, q, qd), rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(t.bias, jb.coriolis_forces(brace, q, qd) + jb.gravity_forces(brace, q),
+                                   rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(t.jacobian, jb.jacobian(brace, q), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(t.lengths, jb.leg_lengths(brace, q), rtol=1e-15)

@@ -58,3 +58,33 @@ def test_solve_rejects_bad_shapes():
         jb.solve(np.ones((3, 2)), np.ones(3))
     with pytest.raises(ValueError, match="expected a"):
         jb.solve(np.eye(3), np.ones(4))
+
+
+def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
+    """J^T tau = F by block back-substitution and (M + M_T) x = b by block elimination
+    agree with LAPACK on the dense 18 x 18 systems, values and gradients."""
+    from jaxbrace._linalg import (
+        gauss_jordan,
+        solve_block_lower_bidiagonal_transpose,
+        solve_block_tridiagonal_spd,
+    )
+
+    q = jnp.asarray(random_pose(rng))
+    jac = jb.jacobian(brace, q)
+    mass = jb.mass_matrix(brace, q) + jnp.diag(torso.mass.reshape(-1))
+    f = jnp.asarray(rng.normal(size=18))
+    np.testing.assert_allclose(solve_block_lower_bidiagonal_transpose(jac, f),
+                               np.linalg.solve(np.asarray(jac).T, f), rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(solve_block_tridiagonal_spd(mass, f), np.linalg.solve(mass, f),
+                               rtol=1e-11, atol=1e-14)
+    for ours, ref, a in [(solve_block_lower_bidiagonal_transpose, lambda a, b: jnp.linalg.solve(a.T, b), jac),
+                         (solve_block_tridiagonal_spd, jnp.linalg.solve, mass)]:
+        loss = lambda s, a, b: jnp.sum(jnp.sin(s(a, b)))  # noqa: E731
+        g_ours = jax.grad(loss, argnums=(1, 2))(ours, a, f)
+        g_ref = jax.grad(loss, argnums=(1, 2))(ref, a, f)
+        for x, y in zip(g_ours, g_ref):
+            np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9 * np.max(np.abs(y)))
+    # the batched Gauss-Jordan pivots: a zero leading entry
+    a = np.array([[[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]]] * 2)
+    b = np.ones((2, 3, 2))
+    np.testing.assert_allclose(gauss_jordan(a, b), np.linalg.solve(a, b), rtol=1e-12)

@@ -487,9 +487,28 @@ def _readme(res):
         "| --- | --- | --- | --- |",
     ]
     for t in res["targets"]:
-        met = "—" if t["met"] is None else ("yes" if t["met"] else "**no**")
-        lines.append(f"| {t['target']} | {_fmt(t['value'])} {t['unit']} | {t['sense']} "
+        if t["met"] is None:
+            met = "not measured"
+        elif t["met"]:
+            met = "yes"
+        else:
+            factor = t["value"] / t["limit"] if t["sense"].startswith("<") else t["limit"] / t["value"]
+            met = f"**no**, by {factor:.2f}x"
+        unit = f" {t['unit']}" if t["value"] is not None else ""
+        lines.append(f"| {t['target']} | {_fmt(t['value'])}{unit} | {t['sense']} "
                      f"{_fmt(t['limit'])} {t['unit']} | {met} |")
+    per_op = s["us_per_step"] / max(s["scan_body_ops"]["total"], 1)
+    lines += [
+        "",
+        "What bounds the misses: the single step is "
+        f"{s['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (this run's step "
+        "time / its op count), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
+        "dgemm rate: the cost of launching each small operation, not arithmetic. MuJoCo C runs its whole step as one compiled C function. Batching "
+        "amortises the dispatch, but the per-patient work then runs as small batched matmuls. "
+        "Reverse mode adds the backward pass of the same operations (plus the recomputation "
+        "when checkpointed). Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
+        "the model (and, for the gradient, its transpose).",
+    ]
     lines += [
         "",
         "## One rollout",
