@@ -41,7 +41,6 @@ SIZES = dict(
     batch=((100, 4_000), (1_000, 4_000), (10_000, 300)),
     batch_quick=((100, 500), (1_000, 500)),
     grad_steps=(2_000, 500),
-    memory_patients_steps=(16, 3_000),
     numpy_steps=(300, 50),
     numba_steps=(5_000, 0),  # 0: skipped (its compile alone takes ~1 min)
     mujoco_steps=(20_000, 5_000),
@@ -49,6 +48,7 @@ SIZES = dict(
     mjx_steps=(500, 100),
     mjx_batch=(64, 16),
 )
+MEMORY_CHECK = (16, 3_000)  # patients, steps of the reverse-mode memory target (full mode only)
 CHUNK_PER_DEVICE = 50  # patients per device per compiled call (larger batches ran slower here)
 
 
@@ -293,7 +293,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             finite=bool(np.all(np.isfinite(g))))
         log(f"gradient {name}: {t / fwd_s:.2f} x forward, compile {comp_s:.1f} s")
     if not quick:
-        n_pat, n_steps = size["memory_patients_steps"]
+        n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
         torsos = _patients(base.torso, n_pat, seed=1)
         batch_grad = jax.jit(jax.grad(lambda g: jnp.mean(jax.vmap(lambda t: loss(g, scm, t))(torsos))))
@@ -502,7 +502,7 @@ def _readme(res):
         "",
         "What bounds the misses: the single step is "
         f"{s['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (this run's step "
-        "time / its op count), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
+        f"time / its op count), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
         "dgemm rate: the cost of launching each small operation, not arithmetic. MuJoCo C runs its whole step as one compiled C function. Batching "
         "amortises the dispatch, but the per-patient work then runs as small batched matmuls. "
         "Reverse mode adds the backward pass of the same operations (plus the recomputation "
