@@ -25,8 +25,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ._eom import DynamicsTerms, dynamics_terms
-from ._linalg import solve
+from ._eom import DynamicsTerms, actuator_forces_from_terms, dynamics_terms
 from ._rls import RLSParams, RLSState, rls_init, rls_update
 from ._sensors import Signals
 from ._trajectory import Reference, cubic_trajectory
@@ -216,7 +215,7 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
     m_t = ctrl.model.torso_mass.reshape(-1)
     f_tau = idc_generalized_force(p, terms.mass + jnp.diag(m_t), terms.bias, q, qd, q_ref, qd_ref,
                                   qdd_ref, wrench - m_t * qdd_prev)
-    tau = solve(terms.jacobian.T, f_tau)
+    tau = actuator_forces_from_terms(terms, f_tau)
     command = Command(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
                       force=force, theta_hat=rls.theta)
     return command, ControllerState(qd, e_dot, admittance, rls)

@@ -48,7 +48,7 @@ from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import SensorLayout, SensorParams, SensorState, Signals, sense, sensor_init, sensor_key
 from ._trajectory import Reference, check_reference
-from ._types import STATUS_DIVERGED, STATUS_LIMIT, STATUS_NAMES, STATUS_OK, Brace, State, Torso, Trajectory
+from ._types import STATUS_DIVERGED, STATUS_LIMIT, STATUS_OK, Brace, State, Torso, Trajectory
 
 
 # A state beyond these is called diverged (the brace's workspace is a few cm and rad).
