@@ -106,6 +106,8 @@ from ._simulate import control_period as control_period
 from ._simulate import make_controller as make_controller
 from ._simulate import perfect_model as perfect_model
 from ._simulate import run_closed_loop as run_closed_loop
+from ._simulate import loop_init as loop_init
+from ._simulate import loop_step as loop_step
 
 # The measurement boundary: sensors and plants
 from ._sensors import ChannelParams as ChannelParams

@@ -144,7 +144,9 @@ def _status(brace, q, tau, mech_new, status_prev):
     return diverged, status, stroke, tau_abs
 
 
-def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
+def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
+    """One period of the closed loop of `simulate` (sensors, controller, plant, status):
+    returns (LoopState, Trajectory record). The scan body; public for profiling."""
     ctrl = make_controller(params, scenario)
     q, qd = carry.plant.mech
     command, _, sstate, cstate = control_period(ctrl, params.sensors, scenario.sensors, params.seed,
@@ -175,7 +177,8 @@ def _period(params: SimParams, scenario: Scenario, carry: LoopState, k):
     return new_carry, record
 
 
-def initial_state(params: SimParams, scenario: Scenario) -> LoopState:
+def loop_init(params: SimParams, scenario: Scenario) -> LoopState:
+    """The LoopState at t = 0 (plant at rest at reference.initial_offset)."""
     pstate, truth = jax_plant_init(params.torso, State(params.reference.initial_offset, jnp.zeros(18)))
     sstate, cstate = control_init(make_controller(params, scenario), scenario.sensors, truth)
     return LoopState(pstate, truth, sstate, cstate, jnp.asarray(STATUS_OK))
@@ -188,11 +191,11 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     check_reference(params.reference)
 
     def body(carry, k):
-        return _period(params, scenario, carry, k)
+        return loop_step(params, scenario, carry, k)
 
     if scenario.remat:
         body = jax.checkpoint(body)
-    _, traj = jax.lax.scan(body, initial_state(params, scenario), jnp.arange(scenario.n_steps))
+    _, traj = jax.lax.scan(body, loop_init(params, scenario), jnp.arange(scenario.n_steps))
     return traj
 
 

@@ -252,7 +252,7 @@ def _sec_setup(f):
     box = {tuple(r) for r in st["ranges"].values() if r}
     box_txt = f", box [{_g(box.copy().pop()[0])}, {_g(box.copy().pop()[1])}]" if len(box) == 1 else ""
     L.append(
-        f"Setup: the full brace model (the core's `_period`), {st['controller'].upper()} with RLS from theta0 = 0 "
+        f"Setup: the full brace model (the core's `jb.loop_step`), {st['controller'].upper()} with RLS from theta0 = 0 "
         f"as configured, the paper's {_g(st['move_mm'])} mm move, {st['integrator']}, dt = {_g(st['dt_ms'])} ms, "
         f"{st['n_steps']} steps ("
         + (f"{_g(st['move_s'])} s move + {_g(st['hold_s'])} s hold" if st["hold_s"] and st["hold_s"] > 0 else

@@ -187,8 +187,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from .. import twin
-    from .._simulate import _period, initial_state
+    from jaxbrace import twin
     from .peers import numba_loop, numpy_loop
 
     pick = 1 if quick else 0
@@ -220,8 +219,8 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         f"{res['single']['scan_body_ops']['total']} XLA ops per step")
 
     # 5a. flops of one period (controller + plant)
-    carry0 = initial_state(params, sc1)
-    period = jax.jit(lambda p, c: _period(p, sc1, c, jnp.asarray(1))[0])
+    carry0 = jb.loop_init(params, sc1)
+    period = jax.jit(lambda p, c: jb.loop_step(p, sc1, c, jnp.asarray(1))[0])
     cost = period.lower(params, carry0).compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     flops = float(cost.get("flops", float("nan")))
