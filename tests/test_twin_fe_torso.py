@@ -5,6 +5,7 @@ import pytest
 
 import jaxbrace as jb
 from jaxbrace import twin
+from jaxbrace.experiments import fe_analysis as fa
 from jaxbrace.twin import fe_torso as fe
 
 
@@ -23,11 +24,11 @@ def test_torso_mesh_is_valid():
 
 def test_fit_stiffness():
     x = np.linspace(0, -0.012, 50)
-    k, ci, c = fe.fit_stiffness(x, 2000.0 * x + 0.3)
+    k, ci, c = fa.fit_stiffness(x, 2000.0 * x + 0.3)
     assert abs(k - 2000.0) < 1e-8 and ci < 1e-6 and abs(c - 0.3) < 1e-10
-    assert np.isnan(fe.fit_stiffness(np.zeros(5), np.ones(5))[0])
+    assert np.isnan(fa.fit_stiffness(np.zeros(5), np.ones(5))[0])
     with pytest.raises(ValueError):
-        fe.fit_stiffness(x, x[:-1])
+        fa.fit_stiffness(x, x[:-1])
 
 
 def test_short_fe_run_forces_and_eq40():
@@ -39,10 +40,10 @@ def test_short_fe_run_forces_and_eq40():
     shape = fe.TorsoShape(n_cross=3, n_height=6)
     params = fe.FEParams(displacement=-4e-3, move_duration=0.3, hold=0.1, moving_rings=(0,), kv=30.0)
     run = fe.run_fe_experiment(brace, shape, params)
-    fx = fe.interaction_x(run)
+    fx = fa.interaction_x(run)
     assert fx[-1, 0] < -0.5  # N: the brace pushes the torso along -x
     contact_b = run["ring_contact"][:, 0, :3]
     pads_b = run["pad_force"].reshape(len(run["t"]), 3, 6, 3).sum(axis=2)[:, 0]
     np.testing.assert_allclose(contact_b, pads_b, atol=1e-9)
-    w = fe.eq40_wrench(twin.massless_limbs(brace), None, run, "desired")
+    w = fa.eq40_wrench(twin.massless_limbs(brace), run, "desired")
     assert abs(w[-1, 0] - fx[-1, 0]) < 0.05 * abs(fx[-1, 0])

@@ -36,3 +36,8 @@ TABLE5 = {
     ("SGP3", "PIC", "set1"): (10.5578, 69.9322, 0.0026, 2.6828e-04),
     ("SGP3", "PIC", "set2"): (11.9646, 78.3021, 0.0017, 3.0824e-04),
 }
+
+# The paper's printed mean of those three pressures (kPa; their arithmetic mean is 61.9),
+# and the literature range it compares with (refs [19-24], kPa).
+FE_MEAN_PRESSURE_PRINTED_KPA = 63.86
+LITERATURE_PRESSURE_RANGE_KPA = (1.0, 112.0)

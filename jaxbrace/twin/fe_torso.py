@@ -1,4 +1,6 @@
-"""MB-FE-style torso in MuJoCo C (paper Section 2.1 / 4.1), with the brace of `mjcf`.
+"""MB-FE-style torso in MuJoCo C (paper Section 2.1 / 4.1), with the brace of `mjcf`: model
+building and the experiment as a simulation. Its analysis (stiffness fits, pressures, the
+Eq. (40) pipeline) is in `jaxbrace.experiments.fe_analysis`.
 
 The patient scan of the paper is not available, so the torso is a parametric elliptic
 cylinder (`TorsoShape`), meshed with linear tetrahedra and simulated as a MuJoCo 3D flex
@@ -209,7 +211,7 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     return model, info
 
 
-def _pad_contact_forces(model, data, pad_geoms):
+def pad_contact_forces(model, data, pad_geoms):
     """(n_pads, 3) world force that the torso exerts on each pad (sum over its contacts)."""
     index = {int(g): p for p, g in enumerate(pad_geoms)}
     out = np.zeros((len(pad_geoms), 3))
@@ -269,7 +271,7 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
             rows["q"].append(q)
             rows["q_des"].append(q_des_all[i])
             rows["tau"].append(data.actuator_force.copy())
-            rows["pad_force"].append(_pad_contact_forces(model, data, info["pad_geoms"]))
+            rows["pad_force"].append(pad_contact_forces(model, data, info["pad_geoms"]))
             rows["ring_contact"].append(np.stack([data.qfrc_constraint[a:a + 6] for a in dof]))
         if i < n_steps:
             mujoco.mj_step(model, data)
@@ -290,89 +292,5 @@ def jax_vmap_lengths(brace, qs):
     return jax.jit(jax.vmap(lambda q: leg_lengths(brace, q)))(qs)
 
 
-def fit_stiffness(displacement, force):
-    """Least-squares line force = k displacement + c (the paper's linear fit in MATLAB's CFT).
-
-    Args: displacement (T,) m, force (T,) N, both signed along x (force on the torso).
-    Returns (k N/m, half-width of its 95 % confidence interval N/m, c N).
-    """
-    x, f = np.asarray(displacement, float), np.asarray(force, float)
-    if x.shape != f.shape or x.ndim != 1 or len(x) < 3:
-        raise ValueError(f"need two equal (T,) arrays with T >= 3, got {x.shape}, {f.shape}")
-    if np.ptp(x) == 0.0:  # a ring that did not move: no slope
-        return float("nan"), float("nan"), float(np.mean(f))
-    a = np.stack([x, np.ones_like(x)], axis=1)
-    coef, res, *_ = np.linalg.lstsq(a, f, rcond=None)
-    dof = len(x) - 2
-    sigma2 = float(np.sum((a @ coef - f) ** 2)) / dof
-    cov = sigma2 * np.linalg.inv(a.T @ a)
-    return float(coef[0]), float(1.96 * np.sqrt(cov[0, 0])), float(coef[1])
-
-
-def interaction_x(run):
-    """(T, 3) x force (N) that the brace exerts on the torso at rings B, C, D (= -pads' force)."""
-    t = len(run["t"])
-    return -run["pad_force"].reshape(t, 3, 6, 3).sum(axis=2)[..., 0]
-
-
-def stiffness_table(run, against="measured"):
-    """Per ring (3,) of (k, ci95, c) from force on the torso vs ring x displacement.
-
-    against: "measured" (ring displacement in MuJoCo) or "desired" (the cubic, as the paper).
-    """
-    f = interaction_x(run)
-    x = run["q"][:, 0::6] if against == "measured" else run["q_des"][:, 0::6]
-    return [fit_stiffness(x[:, k], f[:, k]) for k in range(3)]
-
-
-def pressure_table(run):
-    """Per ring: paper-style pressure mean_t |F_x| / 6 cm^2, peak pad pressure (peak normal
-    force of one pad / 6 cm^2) and peak mean pressure over the pads in contact (kPa)."""
-    t = len(run["t"])
-    normals = np.array([p[2] for p in run["info"]["pads"]]).reshape(3, 6, 3)
-    pf = run["pad_force"].reshape(t, 3, 6, 3)
-    normal_force = np.einsum("tkpi,kpi->tkp", pf, normals)  # >= 0 when pressed
-    fx = np.abs(interaction_x(run))
-    rows = []
-    for k in range(3):
-        n_contact = np.maximum((normal_force[:, k] > 1e-3).sum(axis=1), 1)
-        rows.append(dict(
-            paper_style_kpa=float(fx[:, k].mean() / PAD_AREA / 1e3),
-            peak_pad_kpa=float(normal_force[:, k].max() / PAD_AREA / 1e3),
-            peak_contact_mean_kpa=float((normal_force[:, k].sum(axis=1) / (n_contact * PAD_AREA)).max() / 1e3),
-            peak_force_n=float(fx[:, k].max()),
-        ))
-    return rows
-
-
-def eq40_wrench(brace, torso_free, run, motion="desired"):
-    """Paper Eq. (40): F_e = J^T tau - M qdd - C qd - G from the MuJoCo actuator forces.
-
-    motion: "desired" (the cubic q, qd, qdd, as the paper) or "measured" (MuJoCo ring poses,
-    qd and qdd by central differences). Returns (T, 18) generalised wrench on the torso.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from .._dynamics import coriolis_forces, gravity_forces, mass_matrix
-    from .._kinematics import jacobian
-    from .._trajectory import cubic_trajectory
-
-    t = jnp.asarray(run["t"])
-    if motion == "desired":
-        target = jnp.asarray(run["q_des"][-1])
-        # The cubic is exactly recovered from its end point and duration.
-        duration = float(run["move_duration"])
-        q, qd, qdd = cubic_trajectory(target, duration, t)
-    elif motion == "measured":
-        q = jnp.asarray(run["q"])
-        qd = jnp.gradient(q, t, axis=0)
-        qdd = jnp.gradient(qd, t, axis=0)
-    else:
-        raise ValueError(f"motion must be 'desired' or 'measured', got {motion!r}")
-
-    def one(q, qd, qdd, tau):
-        return (jacobian(brace, q).T @ tau - mass_matrix(brace, q) @ qdd
-                - coriolis_forces(brace, q, qd) - gravity_forces(brace, q))
-
-    return np.asarray(jax.jit(jax.vmap(one))(q, qd, qdd, jnp.asarray(run["tau"])))
+# The name the first version used (kept for callers such as a MuJoCo + FE plant).
+_pad_contact_forces = pad_contact_forces
