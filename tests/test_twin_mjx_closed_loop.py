@@ -30,8 +30,10 @@ def test_mjx_jit_rollout_matches_jax_1s(models):
     m = twin.mjx_model(brace, None, DT)
     got = jax.jit(lambda s, u: twin.mjx_rollout(m, brace, torso, s, u))(s0, taus)
     ref = jb.rollout(brace, torso, s0, taus, DT)
-    assert np.max(np.abs(got.q - ref.q)) < 1e-8
-    assert np.max(np.abs(got.qd - ref.qd)) < 1e-7
+    # RK4 in a rotation chart, as MuJoCo C 4 (mujoco-mjx's own RK4 is second order in the
+    # rotations and was ~1e-8 off here)
+    assert np.max(np.abs(got.q - ref.q)) < 1e-10
+    assert np.max(np.abs(got.qd - ref.qd)) < 1e-9
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxbrace as jb
-from jaxbrace import State
+from jaxbrace import State, twin
 from jaxbrace.twin import (
     build_model, jax_closed_loop, leg_pd_policy, massless_limbs, mjx_batched_rollout, mjx_model,
     mjx_rollout, mujoco_closed_loop, mujoco_forward_dynamics, mujoco_rollout,
@@ -150,3 +150,122 @@ def throughput(full, torso, batch=16, n_steps=200):
         rows.append(dict(method=name, batch=batch, steps=n_steps, first_call_s=first, warm_s=warm,
                          patient_steps_per_s=batch * n_steps / warm))
     return rows
+
+
+IMPEDANCES = (0.99, 0.999, 0.9999)
+
+
+def _eps(d):
+    return (1.0 - d) / d
+
+
+def limb_check(full, torso, n_states=20, n_steps=N):
+    """The rigid-limb twin (`twin.RigidLimbModel`) against the full JAX model (limb masses).
+
+    Accelerations at random states (random leg forces, no torso) for the impedances in
+    IMPEDANCES, their linear extrapolation to a hard constraint ((1 - d)/d -> 0), and a 1 s
+    free motion (leg forces zero, gravity, torso spring-damper without mass). Returns
+    (rows, facts).
+    """
+    zero = torso._replace(mass=jnp.zeros((3, 6)), stiffness=jnp.zeros((3, 6)), damping=jnp.zeros((3, 6)))
+    torso0 = torso._replace(mass=jnp.zeros((3, 6)))
+    massless = massless_limbs(full)
+    fd = jax.jit(jb.forward_dynamics)
+    rng = np.random.default_rng(1)
+    states = [(*random_state(rng), rng.normal(size=18) * 20.0) for _ in range(n_states)]
+    ref = [np.asarray(fd(full, zero, q, qd, tau)) for q, qd, tau in states]
+    ref_ml = [np.asarray(fd(massless, zero, q, qd, tau)) for q, qd, tau in states]
+    rows, facts, qdd = [], {}, {}
+
+    def add(check, value, unit, note, key=None):
+        rows.append(dict(check=check, value=float(value), unit=unit, note=note))
+        if key:
+            facts[key] = float(value)
+
+    viol = []
+    for d in IMPEDANCES:
+        rl = twin.RigidLimbModel(full, impedance=d)
+        out = [twin.rigid_limb_forward_dynamics(rl, q, qd, tau) for q, qd, tau in states]
+        qdd[d] = [o[0] for o in out]
+        viol += [o[1] for o in out]
+        rel = max(_err(a, b) / np.abs(b).max() for a, b in zip(qdd[d], ref))
+        add(f"qdd vs jb full, {n_states} random states, impedance d = {d}", rel, "relative",
+            f"max |dqdd| / max |qdd|; / ((1-d)/d) = {rel / _eps(d):.3g}", f"qdd_rel_{d}")
+    d1, d2 = IMPEDANCES[-2:]
+    e1, e2 = _eps(d1), _eps(d2)
+    ext = [(e1 * b - e2 * a) / (e1 - e2) for a, b in zip(qdd[d1], qdd[d2])]
+    add("qdd vs jb full, linear extrapolation to a hard constraint", max(_err(a, b) / np.abs(b).max()
+        for a, b in zip(ext, ref)), "relative", f"from d = {d1}, {d2}", "qdd_rel_extrap")
+    add("qdd of the rigid-limb twin vs jb massless legs (the check's teeth)",
+        max(_err(a, b) / np.abs(c).max() for a, b, c in zip(qdd[d2], ref_ml, ref)), "relative",
+        "limb dynamics on", "qdd_rel_massless")
+    add("constraint violation at the set states, position", max(v[0] for v in viol), "m", "max |efc_pos|-style, tip vs top joint")
+    add("constraint violation at the set states, velocity", max(v[1] for v in viol), "m/s", "")
+
+    s0 = State(jnp.asarray(rng.normal(size=18) * 1e-3), jnp.asarray(rng.normal(size=18) * 0.05))
+    taus = np.zeros((n_steps, 18))
+    ref_traj = np.asarray(jb.rollout(full, torso0, s0, jnp.asarray(taus), DT).q)
+    ml_traj = np.asarray(jb.rollout(massless, torso0, s0, jnp.asarray(taus), DT).q)
+    traj, diag = {}, {}
+    for d in (d1, d2):
+        st, diag[d] = twin.rigid_limb_rollout(twin.RigidLimbModel(full, impedance=d, timestep=DT), torso0, s0, taus)
+        traj[d] = st.q
+        add(f"1 s free motion, impedance d = {d}: max |dq| vs jb full", _err(st.q, ref_traj), "m or rad",
+            f"RK4, dt = {DT * 1e3:g} ms", f"traj_err_{d}")
+        add(f"1 s free motion, d = {d}: max constraint violation, position", diag[d]["violation_pos"].max(), "m",
+            "max |efc_pos| of the connect rows", f"viol_pos_{d}")
+        add(f"1 s free motion, d = {d}: max constraint violation, velocity", diag[d]["violation_vel"].max(), "m/s",
+            "", f"viol_vel_{d}")
+    ext_traj = (e1 * traj[d2] - e2 * traj[d1]) / (e1 - e2)
+    add("1 s free motion, extrapolated to a hard constraint: max |dq| vs jb full", _err(ext_traj, ref_traj),
+        "m or rad", "", "traj_err_extrap")
+    add("1 s free motion: effect of the limbs (jb full vs jb massless legs)", _err(ml_traj, ref_traj), "m or rad",
+        f"motion range {float(np.abs(ref_traj).max()):.3g}", "traj_limb_effect")
+    add("1 s free motion: max leg spin about its axis", diag[d2]["spin"].max(), "rad/s",
+        "starts at 0; the JAX model has no spin DOF", "spin_max")
+    facts["impedances"] = IMPEDANCES
+    return rows, facts
+
+
+def mjx_gap(full, torso, dts=(1e-3, 5e-4)):
+    """One-step differences that locate the MJX-vs-MuJoCo C gap (rows, facts).
+
+    At a state with rotational velocities ~0.5 rad/s: `mjx.step` (mujoco-mjx's RK4) against
+    MuJoCo C's mj_step without the torso, at two time steps (its order), and our stage
+    RK4 (`twin.mjx_step`) with the torso against mj_step + mjcb_passive.
+    """
+    import mujoco
+    from mujoco import mjx
+
+    brace = massless_limbs(full)
+    torso0 = torso._replace(mass=jnp.zeros((3, 6)))
+    q, qd = random_state(np.random.default_rng(3))
+    tau = np.random.default_rng(4).normal(size=18) * 10.0
+    rows, facts = [], {}
+    step_mjx = jax.jit(mjx.step)
+    step_ours = jax.jit(twin.mjx_step)
+    for dt in dts:
+        m = build_model(brace, timestep=dt, integrator="RK4")
+        d = mujoco.MjData(m)
+        twin.set_state(brace, d, q, qd)
+        d.ctrl[:] = tau
+        qpos0, qvel0 = d.qpos.copy(), d.qvel.copy()
+        mujoco.mj_step(m, d)
+        mm = mjx.put_model(m)
+        dj = mjx.make_data(mm).replace(qpos=jnp.asarray(qpos0), qvel=jnp.asarray(qvel0), ctrl=jnp.asarray(tau))
+        e = float(np.abs(np.asarray(step_mjx(mm, dj).qpos) - d.qpos).max())
+        rows.append(dict(check=f"one step, no torso: mjx.step vs MuJoCo C mj_step, dt = {dt * 1e3:g} ms", value=e,
+                         unit="qpos", note="mujoco-mjx RK4"))
+        facts[f"mjx_step_err_{dt}"] = e
+        d = mujoco.MjData(m)
+        twin.set_state(brace, d, q, qd)
+        d.ctrl[:] = tau
+        with twin.TorsoCallback(brace, torso0):
+            mujoco.mj_step(m, d)
+        ours = step_ours(mm, dj, brace, torso0, jnp.asarray(tau))
+        e = float(np.abs(np.asarray(ours.qpos) - d.qpos).max())
+        rows.append(dict(check=f"one step, torso per stage: twin.mjx_step vs mj_step + mjcb_passive, dt = {dt * 1e3:g} ms",
+                         value=e, unit="qpos", note="RK4 in a rotation chart"))
+        facts[f"ours_step_err_{dt}"] = e
+    facts["mjx_order_ratio"] = facts[f"mjx_step_err_{dts[0]}"] / facts[f"mjx_step_err_{dts[1]}"]
+    return rows, facts

@@ -16,6 +16,8 @@ import jaxbrace as jb
 
 from . import fe_analysis as fa
 from . import twin_checks as tc
+from jaxbrace.twin.limbs import AXIAL_INERTIA_FRACTION
+
 from .paper import FE_MEAN_PRESSURE_PRINTED_KPA, IN_VIVO_STIFFNESS, LEVELS, LITERATURE_PRESSURE_RANGE_KPA
 
 
@@ -118,8 +120,8 @@ torso mass) MuJoCo C agrees with `jb.forward_dynamics` to {f['qdd_rel']:.1e} rel
 `jb.rollout` to {f['stage_err_min']:.1e} to {f['stage_err_max']:.1e} over 1 s at dt = {tc.DT * 1e3:g} ms (the RK4
 truncation difference of two coordinate systems). Holding the torso wrench over the step
 costs {f['step_err_min']:.1e} to {f['step_err_max']:.1e} m, so a per-step `xfrc_applied` loop is not an exact
-cross-check at this dt. MJX over 1 s of the chirp force history (rotations to
-{f['chirp_rot_max']:.2g} rad, lightly damped): {f['mjx_err']:.2g} m (see section 2 for where it comes from).
+cross-check at this dt. MJX (under jit, our RK4 with the torso per stage) over 1 s of the chirp force history (rotations to
+{f['chirp_rot_max']:.2g} rad, lightly damped): {f['mjx_err']:.2g} m (section 2 says where the earlier 1.6e-6 m came from).
 The closed loop is a JAX PD on the leg lengths (`leg_pd_policy`) with MuJoCo C as the plant
 against the same loop on `jb.step`. The limb masses ({f['limb_mass_kg']:.2f} kg against {f['ring_mass_kg']:.1f} kg of
 rings) raise single entries of M by up to {100 * f['limb_diag_rel']:.0f} % (q index {f['limb_diag_index']}), so
@@ -127,6 +129,59 @@ accelerations differ by up to {100 * f['limb_qdd_rel']:.0f} % in one coordinate 
 trajectories by the amount in the table: the tendon-leg twin is not a substitute for the
 limb model, which is why its exact comparison is made on the massless brace.
 """
+
+
+def _limb_text(lc, lf, gap_facts):
+    f, g = lf, gap_facts
+    d1, d2 = f["impedances"][-2:]
+    gap = ""
+    if g:
+        gap = f"""
+### Where the MJX-vs-MuJoCo gap came from
+
+One RK4 step at a state with rotational velocities of ~0.5 rad/s (rows at the end of
+`cross_check.csv`): `mjx.step` (mujoco-mjx's RK4) differs from MuJoCo C 4's `mj_step` by
+{g['mjx_step_err_0.001']:.2g} at dt = 1 ms and {g['mjx_step_err_0.0005']:.2g} at 0.5 ms (ratio {g['mjx_order_ratio']:.1f}, i.e. a local error
+O(dt^3): second order in the rotations), with or without the torso. MJX's RK4 combines the
+stage body angular velocities directly in the quaternion update, which is exact only when
+they commute; MuJoCo C 4 is fourth order there (its step matches `jb.step`, an RK4 in
+rotation-vector coordinates, to O(dt^5)). The twin's own MJX RK4 (`twin.mjx_step`,
+torso per stage) copied MJX's scheme, so the torso callback was never the cause: the
+earlier "3e-12 per step" was this O(dt^3) term at the rollout's smaller rotation rates,
+and it accumulated to the 1.6e-6 m of the chirp row. `twin.mjx_step` now integrates each
+ring's rotation in a chart R = R0 exp([phi]) around the step's start, dphi/dt =
+J_r(phi)^-1 w_body (classical RK4 in phi): one step now equals `mj_step` +
+`mjcb_passive` to {g['ours_step_err_0.001']:.1g}, and the MJX chirp row above is the result. `mjx.step` itself
+(used for `torso_mode="step"` and without a torso) keeps mujoco-mjx's second-order scheme.
+"""
+    return f"""## 2. The limb dynamics, checked independently (rigid-limb twin)
+
+`twin.RigidLimbModel` (`jaxbrace/twin/limbs.py`): each leg is a cylinder body on a ball
+joint at its base joint and a piston body on a slide joint in the cylinder, closed by an
+equality `connect` between a site at the piston's top joint and the ring's top-joint
+site, with a `motor` on the slide joint; masses, centres of mass and transverse inertias
+from the same brace config as the JAX model. The legs' spin about their axis is a DOF here
+(axial inertia {AXIAL_INERTIA_FRACTION:g} x transverse) that the JAX model leaves out; it starts at zero and no
+force has a moment about the axis. States are written consistently (ball quaternion and
+relative angular velocity, slide length and rate from q, qd). Compared with the full JAX
+model (limb masses included): `jb.forward_dynamics` at random states and random leg forces
+(no torso), and `jb.rollout` over a 1 s free motion (leg forces zero, gravity, the torso
+spring-damper without mass), MuJoCo C RK4 at dt = {tc.DT * 1e3:g} ms.
+
+{_md_table(lc)}
+
+Tolerance. MuJoCo's equality constraints are soft: with impedance d (solimp) the solver
+adds a regulariser R = (1 - d)/d x (diagonal of the constraint-space inverse inertia), so
+a fraction ~(1 - d)/d of the constraint acceleration is left in the motion. The
+acceleration error is proportional to it: {f['qdd_rel_0.99']:.3g}, {f['qdd_rel_0.999']:.3g}, {f['qdd_rel_0.9999']:.3g} relative at d = 0.99,
+0.999, 0.9999 (= {f['qdd_rel_0.9999'] / ((1 - 0.9999) / 0.9999):.3g} (1 - d)/d; d <= 0.9999 in MuJoCo). Extrapolating linearly in (1 - d)/d
+from d = {d1} and {d2} to a hard constraint leaves {f['qdd_rel_extrap']:.2g} relative (the O(((1 - d)/d)^2)
+term), against {f['qdd_rel_massless']:.2g} for the massless-leg model: the limb dynamics (36 bodies) agree with
+the JAX model to the limit MuJoCo's soft constraints allow. Over the 1 s free motion the
+difference is {f['traj_err_0.9999']:.2g} m at d = 0.9999 ({f['traj_err_extrap']:.2g} m extrapolated) against a limb effect of
+{f['traj_limb_effect']:.2g} m; the connect constraints drift by at most {f['viol_pos_0.9999']:.2g} m ({f['viol_vel_0.9999']:.2g} m/s),
+and the legs' spin stays below {f['spin_max']:.2g} rad/s. Test: `tests/test_twin_limbs.py`.
+{gap}"""
 
 
 def _fe_text(fer):
@@ -188,7 +243,7 @@ recorded explicit actuator_force is not exactly what acted during the move).
 """
 
 
-def write_report(out_dir, cc, facts, fer, tp, wall, quick):
+def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, tp, wall, quick):
     text = f"""# MuJoCo / MJX twin of the brace
 
 Regenerate with `jaxbrace twin --out results{' --quick' if quick else ''}` ({wall:.0f} s on this machine, CPU-only JAX).
@@ -196,6 +251,7 @@ Code: `jaxbrace/twin/` (models, rollouts), `jaxbrace/experiments/twin_checks.py`
 `fe_analysis.py` (jobs), `twin_report.py` (this file); tests: `tests/test_twin_*.py`.
 
 {_cross_check_text(cc, facts)}
+{_limb_text(lc, lf, gap_facts)}
 {_fe_text(fer)}
 ## 4. Throughput (CPU, this machine, one run)
 
@@ -218,11 +274,18 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     paths = jb.config_paths(config_dir)
     brace, torso = jb.load_config(paths["brace"]), jb.load_torso(paths["torso"])
     t0 = time.perf_counter()
-    log("[1/3] dynamics cross-check")
+    log("[1/4] dynamics cross-check")
     cc, series, facts = tc.cross_check(brace, torso)
+    gap_facts = {}
+    if not quick:
+        gap_rows, gap_facts = tc.mjx_gap(brace, torso)
+        cc = cc + gap_rows
     _write_csv(os.path.join(out_dir, "cross_check.csv"), cc)
     plot_cross_check(os.path.join(out_dir, "cross_check.png"), series, tc.DT)
-    log(f"[2/3] FE torso ({time.perf_counter() - t0:.0f} s)")
+    log(f"[2/4] rigid-limb twin ({time.perf_counter() - t0:.0f} s)")
+    lc, lf = tc.limb_check(brace, torso)
+    _write_csv(os.path.join(out_dir, "limb_check.csv"), lc)
+    log(f"[3/4] FE torso ({time.perf_counter() - t0:.0f} s)")
     fer = fa.fe_study(brace, quick=quick, log=log)
     _write_csv(os.path.join(out_dir, "fe_table3_stiffness.csv"), fer["t3"])
     _write_csv(os.path.join(out_dir, "fe_pressure.csv"), fer["pressure"])
@@ -231,11 +294,11 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     plot_fe_force_displacement(os.path.join(out_dir, "fe_force_displacement.png"), fer["base"], fer["singles"])
     with open(os.path.join(out_dir, "fe_meta.json"), "w") as f:
         json.dump(fer["meta"], f, indent=1, default=float)
-    log(f"[3/3] throughput ({time.perf_counter() - t0:.0f} s)")
+    log(f"[4/4] throughput ({time.perf_counter() - t0:.0f} s)")
     tp = tc.throughput(brace, torso)
     _write_csv(os.path.join(out_dir, "throughput.csv"), tp)
     wall = time.perf_counter() - t0
-    write_report(out_dir, cc, facts, fer, tp, wall, quick)
+    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, tp, wall, quick)
     log(f"wrote {out_dir}/ in {wall:.0f} s")
     return facts
 

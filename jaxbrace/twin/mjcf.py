@@ -77,6 +77,8 @@ def brace_mjcf(
     gravity=None,
     actuator: str = "motor",
     position_gains=(0.0, 0.0),
+    extra_option: str = "",
+    extra_xml: str = "",
 ) -> str:
     """MJCF text of the brace.
 
@@ -88,13 +90,16 @@ def brace_mjcf(
       contact: enable contacts (False for the rigid twin).
       gravity: (3,) overrides brace.gravity (the FE experiment switches it off).
       actuator: "motor" (ctrl = leg force, N) or "position" (ctrl = leg length, m, with
-        force kp (ctrl - length) - kv d length/dt; `position_gains` = (kp N/m, kv N s/m)).
+        force kp (ctrl - length) - kv d length/dt; `position_gains` = (kp N/m, kv N s/m)),
+        or "none" (passive tendons, e.g. when the legs are rigid bodies with their own motors).
+      extra_option: attributes added to <option> (e.g. solver tolerance).
+      extra_xml: MJCF sections appended inside <mujoco> (equality, more actuators).
     """
     _check_brace(brace)
     if timestep <= 0:
         raise ValueError(f"timestep must be positive, got {timestep}")
-    if actuator not in ("motor", "position"):
-        raise ValueError(f"actuator must be 'motor' or 'position', got {actuator!r}")
+    if actuator not in ("motor", "position", "none"):
+        raise ValueError(f"actuator must be 'motor', 'position' or 'none', got {actuator!r}")
     extra_body = extra_body or {}
     lower = np.asarray(brace.lower_points)
     upper = np.asarray(brace.upper_points)
@@ -160,7 +165,9 @@ def brace_mjcf(
                 f'<spatial name="{name}" width="0.004" rgba="0.1 0.8 0.1 1">'
                 f'<site site="a{k}_{i}"/><site site="b{k}_{i}"/></spatial>'
             )
-            if actuator == "motor":
+            if actuator == "none":
+                pass
+            elif actuator == "motor":
                 actuators.append(f'<motor name="act{k}_{i}" tendon="{name}" gear="1" ctrllimited="false"/>')
             else:
                 actuators.append(
@@ -170,7 +177,7 @@ def brace_mjcf(
     nl = "\n    "
     return f'''<mujoco model="jaxbrace_twin">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="{_f(timestep)}" integrator="{integrator}" gravity="{_vec(g)}">
+  <option timestep="{_f(timestep)}" integrator="{integrator}" gravity="{_vec(g)}" {extra_option}>
     {flag}
   </option>
   <worldbody>
@@ -183,6 +190,7 @@ def brace_mjcf(
   <actuator>
     {nl.join(actuators)}
   </actuator>
+  {extra_xml}
 </mujoco>
 '''
 

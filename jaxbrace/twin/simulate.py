@@ -93,7 +93,7 @@ def mujoco_forward_dynamics(model, brace: Brace, torso: Torso | None, q, qd, tau
     return np.asarray(qacc_to_qdd(q, qd, data.qacc))
 
 
-class _TorsoCallback:
+class TorsoCallback:
     """mjcb_passive that adds the torso wrench at every stage (restores the old callback)."""
 
     def __init__(self, brace, torso):
@@ -111,6 +111,9 @@ class _TorsoCallback:
         mujoco.set_mjcb_passive(self.previous)
 
 
+_TorsoCallback = TorsoCallback  # the first version's name
+
+
 def _plant_loop(model, brace, torso, state0, n_steps, tau_fn, torso_mode):
     """Shared MuJoCo C loop; tau_fn(i, q, qd, t) -> (18,) gives the force held over step i."""
     _check_mode(torso_mode)
@@ -121,7 +124,7 @@ def _plant_loop(model, brace, torso, state0, n_steps, tau_fn, torso_mode):
     q, qd = get_state(brace, data)
     qs.append(q), qds.append(qd)
     use_cb = torso is not None and torso_mode == "stage"
-    ctx = _TorsoCallback(brace, torso) if use_cb else None
+    ctx = TorsoCallback(brace, torso) if use_cb else None
     try:
         if ctx is not None:
             ctx.__enter__()
@@ -200,12 +203,26 @@ def _quat_mul(a, b):
                             w1 * v2 + w2 * v1 + jnp.cross(v1, v2)], axis=-1)
 
 
-def _integrate_free(qpos, vel, h):
-    """MuJoCo's mj_integratePos for three free joints: body-frame rotation of the quaternion."""
-    qp, v = qpos.reshape(3, 7), vel.reshape(3, 6)
-    quat = _quat_mul(qp[:, 3:], quat_from_rotvec(h * v[:, 3:]))
+def _dexp_inv_body(phi, w):
+    """(3, 3) chart coordinates phi, body angular velocities w -> dphi/dt = J_r(phi)^-1 w.
+
+    For R = R0 exp([phi]) the body angular velocity is w = J_r(phi) dphi/dt, with
+    J_r^-1 = I + [phi]/2 + (1/t^2 - (1 + cos t) / (2 t sin t)) [phi]^2, t = |phi|.
+    """
+    t2 = jnp.sum(phi * phi, axis=-1, keepdims=True)
+    small = t2 < 1e-6
+    t = jnp.sqrt(jnp.where(small, 1.0, t2))
+    c = jnp.where(small, 1.0 / 12.0 + t2 / 720.0, 1.0 / t**2 - (1.0 + jnp.cos(t)) / (2.0 * t * jnp.sin(t)))
+    pw = jnp.cross(phi, w)
+    return w + 0.5 * pw + c * jnp.cross(phi, pw)
+
+
+def _chart_pos(qpos0, disp):
+    """qpos0 (21,) '+' disp (18,) = [linear displacement (3), body chart phi (3)] per ring."""
+    qp, dv = qpos0.reshape(3, 7), disp.reshape(3, 6)
+    quat = _quat_mul(qp[:, 3:], quat_from_rotvec(dv[:, 3:]))
     quat = quat / jnp.linalg.norm(quat, axis=-1, keepdims=True)
-    return jnp.concatenate([qp[:, :3] + h * v[:, :3], quat], axis=-1).reshape(21)
+    return jnp.concatenate([qp[:, :3] + dv[:, :3], quat], axis=-1).reshape(21)
 
 
 def _mjx_qacc(m, d, brace, torso, qpos, qvel, tau):
@@ -218,8 +235,13 @@ def _mjx_qacc(m, d, brace, torso, qpos, qvel, tau):
 def mjx_step(m, d, brace: Brace, torso: Torso | None, tau, torso_mode: str = "stage"):
     """One RK4 step of MJX Data `d` with leg forces tau (18,); returns the new Data.
 
-    "stage": our RK4 (MuJoCo's tableau and position integration) with the torso wrench at
-    every stage. "step": `mjx.step` with xfrc_applied from the step's start.
+    "stage": classical RK4 with the torso wrench at every stage, in a chart of each ring's
+    rotation around the step's start (R = R0 exp([phi]), dphi/dt = J_r(phi)^-1 w_body): fourth
+    order in the rotations too, as MuJoCo C 4's mj_step (the 1-step difference scales as
+    dt^5). Combining body angular velocities directly in the quaternion update (what
+    `mjx.step` of mujoco-mjx 3.x does, and this function did before) is second order in the
+    rotations: ~3e-9 per 1-ms step at 0.5 rad/s, the source of the old 1.6e-6 m MJX gap.
+    "step": `mjx.step` with xfrc_applied from the step's start. `torso=None`: `mjx.step`.
     """
     _check_mode(torso_mode)
     dt = m.opt.timestep
@@ -229,16 +251,23 @@ def mjx_step(m, d, brace: Brace, torso: Torso | None, tau, torso_mode: str = "st
             d = d.replace(xfrc_applied=torso_xfrc(brace, torso, d.qpos, d.qvel, nbody=m.nbody))
         return mjx.step(m, d)
     qpos0, qvel0 = d.qpos, d.qvel
-    k_vel, k_acc = [qvel0], [_mjx_qacc(m, d, brace, torso, qpos0, qvel0, tau)]
+
+    def rate(disp, qvel):
+        # d(disp)/dt: linear velocity, and dphi/dt from the body angular velocity.
+        v = qvel.reshape(3, 6)
+        return jnp.concatenate([v[:, :3], _dexp_inv_body(disp.reshape(3, 6)[:, 3:], v[:, 3:])], -1).reshape(18)
+
+    disp = jnp.zeros(18, qvel0.dtype)
+    k_pos, k_acc = [rate(disp, qvel0)], [_mjx_qacc(m, d, brace, torso, qpos0, qvel0, tau)]
     for a in (0.5, 0.5, 1.0):
-        qpos = _integrate_free(qpos0, k_vel[-1], a * dt)
+        disp = a * dt * k_pos[-1]
         qvel = qvel0 + a * dt * k_acc[-1]
-        k_vel.append(qvel)
-        k_acc.append(_mjx_qacc(m, d, brace, torso, qpos, qvel, tau))
+        k_pos.append(rate(disp, qvel))
+        k_acc.append(_mjx_qacc(m, d, brace, torso, _chart_pos(qpos0, disp), qvel, tau))
     w = (1 / 6, 1 / 3, 1 / 3, 1 / 6)
-    vel = sum(wi * k for wi, k in zip(w, k_vel))
+    disp = dt * sum(wi * k for wi, k in zip(w, k_pos))
     acc = sum(wi * k for wi, k in zip(w, k_acc))
-    return d.replace(qpos=_integrate_free(qpos0, vel, dt), qvel=qvel0 + dt * acc, time=d.time + dt)
+    return d.replace(qpos=_chart_pos(qpos0, disp), qvel=qvel0 + dt * acc, time=d.time + dt)
 
 
 def mjx_rollout(m, brace: Brace, torso: Torso | None, state0: State, taus, torso_mode: str = "stage"):
