@@ -47,3 +47,20 @@ def test_short_fe_run_forces_and_eq40():
     np.testing.assert_allclose(contact_b, pads_b, atol=1e-9)
     w = fa.eq40_wrench(twin.massless_limbs(brace), run, "desired")
     assert abs(w[-1, 0] - fx[-1, 0]) < 0.05 * abs(fx[-1, 0])
+
+
+def test_pads_touch_without_preload_at_home():
+    """The flex collides with a 2 mm radius: pads on the mesh surface start 2 mm deep
+    (a preload); with pad_clearance = FLEX_RADIUS (default) they just touch."""
+    import mujoco
+
+    brace = jb.load_config()
+    shape = fe.TorsoShape(n_cross=3, n_height=6)
+    for clearance, lo, hi in ((0.0, -fe.FLEX_RADIUS - 1e-6, -fe.FLEX_RADIUS + 1e-4), (fe.FLEX_RADIUS, -1e-3, 1e-9)):
+        model, info = fe.fe_model(brace, shape, fe.FEParams(pad_clearance=clearance))
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        dist = fe.pad_contact_distances(model, data, info["pad_geoms"])
+        assert len(dist) > 0 and lo <= dist.min() and dist.max() <= hi, (clearance, dist.min(), dist.max())
+        if clearance == 0.0:
+            assert np.abs(fe.pad_contact_forces(model, data, info["pad_geoms"])).sum() > 1e-2

@@ -31,12 +31,13 @@ def _err(a, b):
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b))))
 
 
-def cross_check(full, torso):
+def cross_check(full, torso, quick=False):
     """Dynamics cross-check of the tendon-leg twin. Returns (rows, series, facts).
 
     full: the brace config (with limbs); the exact comparison uses `massless_limbs(full)`.
     rows: dicts (check, value, unit, note); series: {name: (err_stage, err_step, err_limb)}
-    per time step; facts: the numbers the report prose quotes.
+    per time step; facts: the numbers the report prose quotes. quick: without the MJX
+    rollout (its compile takes ~30 s).
     """
     brace = massless_limbs(full)
     torso0 = torso._replace(mass=jnp.zeros((3, 6)))
@@ -110,6 +111,22 @@ def cross_check(full, torso):
     got = mujoco_rollout(brace, torso, s0, forced, DT)
     add("recorded force history with torso mass M_T (armature): max |dq|", _err(got.q, ref.q), "m or rad",
         f"rotations up to {float(np.abs(np.asarray(ref.q)[:, 3::6]).max()):.2g} rad; translational M_T alone is exact")
+    if quick:
+        facts.update(chirp_rot_max=float("nan"), mjx_err=float("nan"))
+    else:
+        _mjx_rows(brace, torso0, s0, forced, add, facts)
+    policy = leg_pd_policy(brace, jnp.tile(jnp.asarray([-12e-3, 0, 0, 0, 0, 0]), 3), move_duration=0.8)
+    zero = State(jnp.zeros(18), jnp.zeros(18))
+    got, tau_mj = mujoco_closed_loop(brace, torso0, policy, zero, N, DT)
+    ref, tau_jb = jax_closed_loop(brace, torso0, policy, zero, N, DT)
+    add("closed loop (JAX PD on leg lengths, MuJoCo plant vs jb.step plant), max |dq|", _err(got.q, ref.q),
+        "m or rad", "1 s")
+    add("closed loop, max |dtau|", _err(tau_mj, tau_jb), "N", f"max |tau| {float(np.abs(tau_jb).max()):.3g} N")
+    return rows, series, facts
+
+
+def _mjx_rows(brace, torso0, s0, forced, add, facts):
+    """MJX under jit (our stage RK4 with the torso) over the recorded force history."""
     m = mjx_model(brace, None, DT)
     t0 = time.perf_counter()
     mj = jax.jit(lambda s, u: mjx_rollout(m, brace, torso0, s, u))(s0, jnp.asarray(forced))
@@ -119,14 +136,6 @@ def cross_check(full, torso):
     add("MJX under jit, recorded force history, max |dq|", _err(mj.q, ref.q), "m or rad",
         f"incl. compile {time.perf_counter() - t0:.0f} s", "mjx_err")
     add("MJX under jit, recorded force history, max |dqd|", _err(mj.qd, ref.qd), "m/s or rad/s", "")
-    policy = leg_pd_policy(brace, jnp.tile(jnp.asarray([-12e-3, 0, 0, 0, 0, 0]), 3), move_duration=0.8)
-    zero = State(jnp.zeros(18), jnp.zeros(18))
-    got, tau_mj = mujoco_closed_loop(brace, torso0, policy, zero, N, DT)
-    ref, tau_jb = jax_closed_loop(brace, torso0, policy, zero, N, DT)
-    add("closed loop (JAX PD on leg lengths, MuJoCo plant vs jb.step plant), max |dq|", _err(got.q, ref.q),
-        "m or rad", "1 s")
-    add("closed loop, max |dtau|", _err(tau_mj, tau_jb), "N", f"max |tau| {float(np.abs(tau_jb).max()):.3g} N")
-    return rows, series, facts
 
 
 def throughput(full, torso, batch=16, n_steps=200):
@@ -204,24 +213,26 @@ def limb_check(full, torso, n_states=20, n_steps=N):
 
     s0 = State(jnp.asarray(rng.normal(size=18) * 1e-3), jnp.asarray(rng.normal(size=18) * 0.05))
     taus = np.zeros((n_steps, 18))
+    T = n_steps * DT
+    facts["free_motion_s"] = T
     ref_traj = np.asarray(jb.rollout(full, torso0, s0, jnp.asarray(taus), DT).q)
     ml_traj = np.asarray(jb.rollout(massless, torso0, s0, jnp.asarray(taus), DT).q)
     traj, diag = {}, {}
     for d in (d1, d2):
         st, diag[d] = twin.rigid_limb_rollout(twin.RigidLimbModel(full, impedance=d, timestep=DT), torso0, s0, taus)
         traj[d] = st.q
-        add(f"1 s free motion, impedance d = {d}: max |dq| vs jb full", _err(st.q, ref_traj), "m or rad",
+        add(f"{T:g} s free motion, impedance d = {d}: max |dq| vs jb full", _err(st.q, ref_traj), "m or rad",
             f"RK4, dt = {DT * 1e3:g} ms", f"traj_err_{d}")
-        add(f"1 s free motion, d = {d}: max constraint violation, position", diag[d]["violation_pos"].max(), "m",
+        add(f"{T:g} s free motion, d = {d}: max constraint violation, position", diag[d]["violation_pos"].max(), "m",
             "max |efc_pos| of the connect rows", f"viol_pos_{d}")
-        add(f"1 s free motion, d = {d}: max constraint violation, velocity", diag[d]["violation_vel"].max(), "m/s",
+        add(f"{T:g} s free motion, d = {d}: max constraint violation, velocity", diag[d]["violation_vel"].max(), "m/s",
             "", f"viol_vel_{d}")
     ext_traj = (e1 * traj[d2] - e2 * traj[d1]) / (e1 - e2)
-    add("1 s free motion, extrapolated to a hard constraint: max |dq| vs jb full", _err(ext_traj, ref_traj),
+    add(f"{T:g} s free motion, extrapolated to a hard constraint: max |dq| vs jb full", _err(ext_traj, ref_traj),
         "m or rad", "", "traj_err_extrap")
-    add("1 s free motion: effect of the limbs (jb full vs jb massless legs)", _err(ml_traj, ref_traj), "m or rad",
+    add(f"{T:g} s free motion: effect of the limbs (jb full vs jb massless legs)", _err(ml_traj, ref_traj), "m or rad",
         f"motion range {float(np.abs(ref_traj).max()):.3g}", "traj_limb_effect")
-    add("1 s free motion: max leg spin about its axis", diag[d2]["spin"].max(), "rad/s",
+    add(f"{T:g} s free motion: max leg spin about its axis", diag[d2]["spin"].max(), "rad/s",
         "starts at 0; the JAX model has no spin DOF", "spin_max")
     facts["impedances"] = IMPEDANCES
     return rows, facts

@@ -18,6 +18,8 @@ from . import fe_analysis as fa
 from . import twin_checks as tc
 from jaxbrace.twin.limbs import AXIAL_INERTIA_FRACTION
 
+from jaxbrace.twin import fe_torso as fe
+
 from .paper import FE_MEAN_PRESSURE_PRINTED_KPA, IN_VIVO_STIFFNESS, LEVELS, LITERATURE_PRESSURE_RANGE_KPA
 
 
@@ -67,17 +69,21 @@ def plot_cross_check(path, series, dt):
     plt.close(fig)
 
 
-def plot_fe_force_displacement(path, base, singles):
+def plot_fe_force_displacement(path, fer):
     plt = _plt()
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    fb = fa.interaction_x(base)
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.9))
+    colors = ("C0", "C1", "C2")
     for k in range(3):
-        axes[0].plot(-1e3 * base["q_des"][:, 6 * k], -fb[:, k], label=LEVELS[k])
-        axes[1].plot(-1e3 * singles[k]["q_des"][:, 6 * k], -fa.interaction_x(singles[k])[:, k], label=LEVELS[k])
-        axes[2].plot(base["t"], -fb[:, k], label=LEVELS[k])
+        for run, ax, style, lab in ((fer["base"], axes[0], "-", "1 s move"), (fer["slow_all"], axes[0], "--", "4 s ramp"),
+                                    (fer["singles"][k], axes[1], "-", "1 s move"), (fer["slow_singles"][k], axes[1], "--", "4 s ramp")):
+            ax.plot(-1e3 * run["q_des"][:, 6 * k], -fa.interaction_x(run)[:, k], style, color=colors[k],
+                    label=f"{LEVELS[k]}, {lab}")
+        axes[2].plot(fer["base"]["t"], -fa.interaction_x(fer["base"])[:, k], color=colors[k], label=f"{LEVELS[k]}")
+        axes[2].plot(fer["preload"]["t"], -fa.interaction_x(fer["preload"])[:, k], ":", color=colors[k],
+                     label=f"{LEVELS[k]}, 2 mm preload (first version)")
     x = np.linspace(0, 12, 2)
     for ax in axes[:2]:
-        ax.plot(x, IN_VIVO_STIFFNESS[0] * x / 1e3, "k--", label=f"in vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m")
+        ax.plot(x, IN_VIVO_STIFFNESS[0] * x / 1e3, "k:", label=f"in vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m")
         ax.set_xlabel("ring displacement -x (desired, mm)")
         ax.set_ylabel("force on torso -x (N)")
     axes[0].set_title("all rings -12 mm (paper's scenario)")
@@ -86,10 +92,42 @@ def plot_fe_force_displacement(path, base, singles):
     axes[2].set_xlabel("time (s)")
     axes[2].set_ylabel("force on torso -x (N)")
     for ax in axes:
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_pad_forces(path, fer, angles):
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.6), sharey=True)
+    for ax, (run, title) in zip(axes, ((fer["slow_all"], "all rings, static (end of the 4 s ramp's hold)"),
+                                       (fer["slow_singles"][0], "ring B alone, static"))):
+        nf = fa.pad_normal_forces(run)
+        width = 0.25
+        for k in range(3):
+            ax.bar(np.arange(6) + (k - 1) * width, nf[k], width, label=LEVELS[k])
+        ax.set_xticks(np.arange(6), [f"{a:g} deg" for a in angles])
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("pad angle around the torso axis (0 = +x side)")
+    axes[0].set_ylabel("pad normal force (N)")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def read_convergence(path):
+    """Rows of fe_convergence.csv (written by `python -m jaxbrace.experiments.fe_convergence`), or None."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in r.items():
+            if k != "mesh":
+                r[k] = float(v)
+    return rows or None
 
 
 def _cross_check_text(cc, facts):
@@ -165,7 +203,7 @@ from the same brace config as the JAX model. The legs' spin about their axis is 
 force has a moment about the axis. States are written consistently (ball quaternion and
 relative angular velocity, slide length and rate from q, qd). Compared with the full JAX
 model (limb masses included): `jb.forward_dynamics` at random states and random leg forces
-(no torso), and `jb.rollout` over a 1 s free motion (leg forces zero, gravity, the torso
+(no torso), and `jb.rollout` over a {f['free_motion_s']:g} s free motion (leg forces zero, gravity, the torso
 spring-damper without mass), MuJoCo C RK4 at dt = {tc.DT * 1e3:g} ms.
 
 {_md_table(lc)}
@@ -177,65 +215,215 @@ acceleration error is proportional to it: {f['qdd_rel_0.99']:.3g}, {f['qdd_rel_0
 0.999, 0.9999 (= {f['qdd_rel_0.9999'] / ((1 - 0.9999) / 0.9999):.3g} (1 - d)/d; d <= 0.9999 in MuJoCo). Extrapolating linearly in (1 - d)/d
 from d = {d1} and {d2} to a hard constraint leaves {f['qdd_rel_extrap']:.2g} relative (the O(((1 - d)/d)^2)
 term), against {f['qdd_rel_massless']:.2g} for the massless-leg model: the limb dynamics (36 bodies) agree with
-the JAX model to the limit MuJoCo's soft constraints allow. Over the 1 s free motion the
+the JAX model to the limit MuJoCo's soft constraints allow. Over the {f['free_motion_s']:g} s free motion the
 difference is {f['traj_err_0.9999']:.2g} m at d = 0.9999 ({f['traj_err_extrap']:.2g} m extrapolated) against a limb effect of
 {f['traj_limb_effect']:.2g} m; the connect constraints drift by at most {f['viol_pos_0.9999']:.2g} m ({f['viol_vel_0.9999']:.2g} m/s),
 and the legs' spin stays below {f['spin_max']:.2g} rad/s. Test: `tests/test_twin_limbs.py`.
 {gap}"""
 
 
-def _fe_text(fer):
+def _convergence_text(conv):
+    if conv is None:
+        return ("Not in this run: `python -m jaxbrace.experiments.fe_convergence --out results` writes\n"
+                "`fe_convergence.csv` (several minutes per level on 2 cores), which this report then quotes.\n")
+    names = ("T11", "T7", "T4")
+    rows = []
+    for i, r in enumerate(conv):
+        row = dict(r)
+        if i > 0:
+            for n in names:
+                row[f"change_{n}_pct"] = 100 * (r[f"k_fit_{n}"] / conv[i - 1][f"k_fit_{n}"] - 1)
+        else:
+            for n in names:
+                row[f"change_{n}_pct"] = float("nan")
+        rows.append(row)
+    last = rows[-1]
+    worst = max(abs(last[f"change_{n}_pct"]) for n in names) if len(rows) > 1 else float("nan")
+    verdict = ("below 5 %: converged to that tolerance" if worst < 5 else
+               "above the 5 % target: NOT converged; the change is the uncertainty of every FE stiffness below")
+    cols = ["mesh", "n_vertices", "k_fit_T11", "k_fit_T7", "k_fit_T4", "change_T11_pct", "change_T7_pct",
+            "change_T4_pct", "k_static_T11", "k_static_T7", "k_static_T4", "runtime_s"]
+    return f"""{_md_table(rows, cols)}
+
+One ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes (uniform
+refinement; local refinement under the pads was not done). Largest change of a ring's
+stiffness between the last two levels ({conv[-2]['mesh'] if len(conv) > 1 else '-'} -> {last['mesh']}): {worst:.1f} %, {verdict}.
+The stiffness falls with refinement (linear tetrahedra lock: a coarse mesh is too stiff), and
+the 2 x 3 cm pads stay smaller than a surface facet until the finest levels. Run as its own
+job (`python -m jaxbrace.experiments.fe_convergence`), not inside `jaxbrace twin`: the
+finest level costs minutes per run on 2 cores.
+"""
+
+
+def _fe_text(fer, conv):
     meta = fer["meta"]
     sh, pa = meta["shape"], meta["params"]
     t3, pr, t4, sens = fer["t3"], fer["pressure"], fer["t4"], fer["sensitivity"]
     ratios = [r["eq40_k"] / r["contact_k"] for r in t4 if abs(r["contact_k"]) > 200]
     lit = LITERATURE_PRESSURE_RANGE_KPA
+    sd = fer["static_dynamic"]
+    one = [r for r in sd if r["protocol"] == "one ring"]
+    conc = [r["k_tangent_12mm"] / r["k_tangent_0mm"] for r in one]
+    dyn_over_static = [r["k_fit_paper"] / r["k_static"] for r in one]
+    c_old, c_new = fer["contact"]
+    fix = fer["fixation"]
+    fix_ratio = [fix[-1][f"one_ring_{n}"] / fix[0][f"one_ring_{n}"] for n in ("T11", "T7", "T4")]
+    b = fer["bounds"]
+    pp = fer["paper_pressure"]
+    yr = fer["young"]
+    mat = fer["matrix"]
+    e_text = ""
+    if "E_for_invivo_kPa" in yr[0]:
+        e_paper = ", ".join(f"{r['E_for_paper_t3_kPa']:.0f}" for r in yr)
+        e_invivo = ", ".join(f"{r['E_for_invivo_kPa']:.0f}" for r in yr)
+        e_text = (f"By log-log interpolation of the one-ring stiffness over E, the paper's per-level values "
+                  f"need E = {e_paper} kPa (T11, T7, T4) and the in-vivo "
+                  f"{IN_VIVO_STIFFNESS[0]:.0f} N/m needs {e_invivo} kPa, at this mesh; "
+                  f"k grows as E^{min(r['loglog_slope'] for r in yr):.2f} to E^{max(r['loglog_slope'] for r in yr):.2f} "
+                  f"(below 1: the contact's own compliance does not scale with E). The mesh change of section 3.1 "
+                  f"carries over to these moduli: a softer converged mesh needs a larger E.")
+    study_mesh = f"{sh['n_cross']}x{sh['n_cross']}x{sh['n_height']}"
+    factor_text = ""
+    if conv is not None and len(conv) > 1 and any(r["mesh"] == study_mesh for r in conv):
+        study = next(r for r in conv if r["mesh"] == study_mesh)
+        fine = conv[-1]
+        factors = [fine[f"k_fit_{n}"] / study[f"k_fit_{n}"] for n in ("T11", "T7", "T4")]
+        factor_text = (f"The study mesh ({study_mesh}) is used for everything below (the finer meshes cost minutes "
+                       f"per run); its one-ring stiffness is {', '.join(f'{1 / f:.2f}' for f in factors)} x that of the finest "
+                       f"mesh ({fine['mesh']}) for T11, T7, T4: read every FE stiffness below as too high by that factor.")
+        if "E_for_invivo_kPa" in fer["young"][0]:
+            e_conv = [r["E_for_paper_t3_kPa"] * f ** (-1 / r["loglog_slope"]) for r, f in zip(fer["young"], factors)]
+            factor_text += (f" Corrected by it (k ~ E^slope), the moduli that give the paper's Table 3 values on the "
+                            f"finest mesh are {', '.join(f'{e:.0f}' for e in e_conv)} kPa (T11, T7, T4).")
     return f"""## 3. MB-FE-style torso (paper Sections 2.1, 4.1, 4.2)
 
 Torso (`fe_torso.TorsoShape`): elliptic cylinder along y, semi-axes a = {sh['half_width']} m (x),
 b = {sh['half_depth']} m (z), height {sh['height']} m, axis at x = {sh['centre_x']} m, z = {sh['centre_z']} m (the rings'
 centres); structured mesh {sh['n_cross']} x {sh['n_cross']} x {sh['n_height']} hexahedra mapped square -> ellipse, 6 linear
 tetrahedra each ({meta['n_vertices']} vertices, {meta['n_tets']} tets), volume {meta['torso_volume_m3']:.4f} m^3, mass
-{meta['torso_mass_kg']:.1f} kg (rho = 1250 kg/m^3). MuJoCo 3D flex with `<elasticity young="1e4" poisson="0.394"
-damping="{pa['flex_damping']}">`; {meta['n_pinned']} vertices below y = {sh['pinned_height']} m pinned (hip and lumbar fixed
-to ring A). 18 box pads (6 cm^2 faces, 1 cm thick), 6 per moving ring at {pa['pad_angles_deg']} deg
-around the axis. Rings driven by MuJoCo `position` actuators on the leg tendons (kp =
-{pa['kp']:.3g} N/m, kv = {pa['kv']:.3g} N s/m) tracking `jb.leg_lengths` of the cubic ({1e3 * pa['displacement']:g} mm in x,
-{pa['move_duration']} s, held {pa['hold']} s), integrator "{pa['integrator']}", dt = {pa['timestep']} s, contact solref =
+{meta['torso_mass_kg']:.1f} kg (rho = 1250 kg/m^3). MuJoCo 3D flex, E = {pa['young']:g} Pa, nu = 0.394, damping
+{pa['flex_damping']} s; {meta['n_pinned']} vertices below y = {sh['pinned_height']} m pinned (fixed to ring A). 18 box pads
+(6 cm^2 faces, 1 cm thick), 6 per moving ring at {pa['pad_angles_deg']} deg around the axis, their
+faces {1e3 * pa['pad_clearance']:g} mm off the mesh surface (the flex collision radius: they touch at home, section
+3.4). Rings driven by MuJoCo `position` actuators on the leg tendons (kp = {pa['kp']:.3g} N/m, kv =
+{pa['kv']:.3g} N s/m) tracking `jb.leg_lengths` of the cubic ({1e3 * pa['displacement']:g} mm in x, {pa['move_duration']} s, held
+{pa['hold']} s: the paper's protocol), integrator "{pa['integrator']}", dt = {pa['timestep']} s, contact solref =
 {pa['solref']}. Choices not in the paper: the shape and dimensions, the mesh, flex damping, pad
 angles, drive gains, duration. The torso is weightless (its vertices carry an upward force
-equal to their weight: rho g H / E = {meta['gravity_sag_ratio']:.2f}, it would otherwise sag under gravity); the
-rings keep gravity. Force = contact force of the pads on the torso (equal to the constraint
-force on the rings' free joints), x component; stiffness = least-squares slope of force vs
-the desired ring displacement (the paper's linear fit). "all rings" is the paper's scenario;
-"one ring" moves one ring while the other two hold home.
+equal to their weight: rho g H / E = {meta['gravity_sag_ratio']:.2f}); the rings keep gravity. Force = contact
+force of the pads on the torso, x component; "fit" = least-squares slope of force vs the
+desired displacement over the run (the paper's linear fit). "all rings" is the paper's
+scenario; "one ring" moves one ring while the other two hold home. FE part of this run:
+{meta['fe_runtime_s']:.0f} s.
 
-### Table 3 analogue (N/m)
+### 3.1 Mesh convergence
+
+{_convergence_text(conv)}
+{factor_text}
+
+### 3.2 Table 3 analogue (N/m, this run's mesh)
 
 {_md_table(t3)}
 
-### In-brace pressure (kPa)
+ci95 is the line fit's 95 % interval, not the model's uncertainty: that is the mesh change
+of 3.1.
 
-"paper_style" = mean over the run of |F_x| / 6 cm^2; "peak_pad" = peak normal force of one
-pad / 6 cm^2; "peak_contact_mean" = peak total normal force / (pads in contact x 6 cm^2).
-Literature range {lit[0]:g}-{lit[1]:g} kPa (paper refs [19-24]); the paper's printed mean {FE_MEAN_PRESSURE_PRINTED_KPA} kPa.
+### 3.3 Static vs dynamic stiffness
+
+The paper protocol keeps the torso's {meta['torso_mass_kg']:.1f} kg of inertia (only gravity is cancelled) and
+flex damping. Beside its fit: the secant F/x at the end of the move and of the hold, and a
+{meta['slow_move_duration']:g} s ramp held {meta['slow_hold']:g} s (quasi-static): its fit, its static secant (mean force over
+the last 0.2 s / -12 mm) and its tangent dF/dx at 0 and 12 mm (cubic fit of F(x) over the
+ramp). N/m.
+
+{_md_table(sd)}
+
+One ring: the paper-protocol fit is {min(dyn_over_static):.3f} to {max(dyn_over_static):.3f} x the static secant, and the secant at
+the end of the 1 s move {min(r['k_secant_end_of_move'] / r['k_static'] for r in one):.3f} to {max(r['k_secant_end_of_move'] / r['k_static'] for r in one):.3f} x (inertia and damping during the move); the static
+curves are {'concave' if max(conc) < 1 else 'not uniformly concave'} (tangent at 12 mm / tangent at 0: {', '.join(f'{c:.2f}' for c in conc)}).
+Curves: `fe_force_displacement.png` (solid: 1 s move, dashed: 4 s ramp).
+
+### 3.4 Contact at home
+
+{_md_table(fer['contact'])}
+
+With the pads' faces on the mesh surface (the first version) the flex's collision radius made
+every pad start in contact with contact.dist = {c_old['home_dist_min_mm']:.3g} to {c_old['home_dist_max_mm']:.3g} mm ({c_old['n_contacts_home']} contacts at
+t = 0): a preload, force {c_old['force_home_T11_n']:.2g} N on T11 at zero displacement, and pads on both sides pressing
+(the spikes at t = 0 of the first version's figure). With the pads {c_new['pad_clearance_mm']:g} mm out, the same
+contacts are found at t = 0 but at dist {c_new['home_dist_min_mm']:.2g} to {c_new['home_dist_max_mm']:.2g} mm (touching), force {c_new['force_home_T11_n']:.2g} N.
+T11's fit changes from {c_old['k_fit_T11']:.0f} to {c_new['k_fit_T11']:.0f} N/m, T7's from {c_old['k_fit_T7']:.0f} to {c_new['k_fit_T7']:.0f}, T4's from {c_old['k_fit_T4']:.0f} to
+{c_new['k_fit_T4']:.0f}; T11's secant at the end of the move from {c_old['k_secant_T11']:.0f} to {c_new['k_secant_T11']:.0f} N/m; pads pressing at the
+end of the move: {c_old['pads_pressing_end_of_move']} of 18 with the preload, {c_new['pads_pressing_end_of_move']} without (the preloaded pads on the trailing side
+keep pushing back until they unload). Everything else in this report is without the preload.
+
+### 3.5 Fixation height
+
+{_md_table(fix)}
+
+Pinned to ~L1 instead of below 7 cm, the one-ring stiffness changes by a factor
+{', '.join(f'{r:.2f}' for r in fix_ratio)} (T11, T7, T4). Ring heights in {{A}}: {', '.join(f'{y:.3f}' for y in meta['ring_y_m'])} m; L1 and L3 taken as 2 and 4
+vertebral levels (~3.5 cm each) below T11 (no scan: an assumption).
+
+### 3.6 What the paper's number implies
+
+Back-of-envelope per ring (N/m; E = {fe.YOUNG:g} Pa): flat punch on a half-space k = 2aE/(1 - nu^2)
+per pad (a = radius of a 6 cm^2 disc), three pads pressing (six as an upper bound); shear
+GA/L and bending 3EI/L^3 of the free segment between the pinned height and the ring; in
+series.
+
+{_md_table(b)}
+
+E sweep (one-ring paper protocol, this mesh), N/m:
+
+{_md_table(yr)}
+
+{e_text}
+
+### 3.7 Pressure, and the paper's inconsistency
+
+{_md_table(pp)}
+
+The paper's own stiffness x 12 mm / 6 cm^2 gives {min(r['implied_kpa'] for r in pp):.1f} to {max(r['implied_kpa'] for r in pp):.1f} kPa per level, yet it
+prints {', '.join(f'{r["printed_kpa"]:g}' for r in pp)} kPa at T11, T7, T4 ({', '.join(f'{r["printed_over_implied"]:.2f}' for r in pp)} x the implied value), and
+its printed mean {FE_MEAN_PRESSURE_PRINTED_KPA} kPa is not the mean of its three values ({sum(r['printed_kpa'] for r in pp) / 3:.2f}). The
+printed pressures cannot come from its printed stiffness with one 6 cm^2 area per level.
+Ours (kPa; "paper_style" = mean |F_x| / 6 cm^2 over the run, "peak_pad" = peak normal force of
+one pad / 6 cm^2; literature {lit[0]:g}-{lit[1]:g} kPa):
 
 {_md_table(pr)}
 
-### Section 4.2 pipeline (Table 4 analogue, N/m)
+### 3.8 Per-pad forces and the level-stiffness matrix
+
+![pad forces](fe_pad_forces.png)
+
+Static level-stiffness matrix K[i, j] = force on the torso at ring i / displacement of
+ring j (N/m; column j from the ring-j-alone ramp). The all-rings stiffness of a level is
+the row sum (superposition; the last column is the all-rings ramp itself):
+
+{_md_table(mat)}
+
+Off-diagonal entries are {'negative' if all(mat[i][f"K_{LEVELS[j].split()[0]}"] < 0 for i in range(3) for j in range(3) if i != j) else 'of mixed sign'}: moving one ring drags the torso
+along and the neighbouring rings' opposite pads take load, so a level's all-rings
+stiffness (row sum) is much smaller than its one-ring stiffness and can be negative; the
+per-pad forces show which pads carry it.
+
+### 3.9 Section 4.2 pipeline (Table 4 analogue, N/m)
 
 MuJoCo actuator forces tau fed to the analytical model of the brace MuJoCo simulates
-(tendon legs: `massless_limbs`): F_e = J^T tau - M qdd - C qd - G (Eq. 40), (q, qd, qdd) the
-desired cubic (as the paper) or the MuJoCo ring motion (finite differences). contact_k is the
-slope of the true contact force in the same run. RMS residual of Eq. (40) against the
-contact force, ring B, all rings, measured motion: {meta['eq40_rms_residual_ringB_n']:.3g} N; at the held end point
-{100 * meta['eq40_end_relative_error_ringB']:.2g} %. Eq. (40) / contact slope ratios (rows with |contact_k| > 200 N/m):
-{min(ratios):.3f} to {max(ratios):.3f} (the "discrete" integrator applies the actuators' kv implicitly, so the
-recorded explicit actuator_force is not exactly what acted during the move).
+(tendon legs: `massless_limbs`, consistent on both sides): F_e = J^T tau - M qdd - C qd - G
+(Eq. 40), (q, qd, qdd) the desired cubic (as the paper) or the MuJoCo ring motion (finite
+differences). contact_k is the slope of the true contact force; eq40_k_limb_brace feeds the
+same forces to the brace with limb masses (the inconsistent first version). RMS residual of
+Eq. (40) against the contact force, ring B, all rings, measured motion:
+{meta['eq40_rms_residual_ringB_n']:.3g} N; at the held end point {100 * meta['eq40_end_relative_error_ringB']:.2g} %. Eq. (40) / contact slope ratios (rows with
+|contact_k| > 200 N/m): {min(ratios):.3f} to {max(ratios):.3f} (the "discrete" integrator applies the actuators'
+kv implicitly, so the recorded explicit actuator_force is not exactly what acted during the
+move).
 
 {_md_table(t4)}
 
-### Sensitivity (all rings protocol)
+### 3.10 Sensitivity (all rings, paper protocol)
 
 {_md_table(sens)}
 
@@ -243,7 +431,7 @@ recorded explicit actuator_force is not exactly what acted during the move).
 """
 
 
-def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, tp, wall, quick):
+def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick):
     text = f"""# MuJoCo / MJX twin of the brace
 
 Regenerate with `jaxbrace twin --out results{' --quick' if quick else ''}` ({wall:.0f} s on this machine, CPU-only JAX).
@@ -252,10 +440,10 @@ Code: `jaxbrace/twin/` (models, rollouts), `jaxbrace/experiments/twin_checks.py`
 
 {_cross_check_text(cc, facts)}
 {_limb_text(lc, lf, gap_facts)}
-{_fe_text(fer)}
+{_fe_text(fer, conv)}
 ## 4. Throughput (CPU, this machine, one run)
 
-{_md_table(tp)}
+{_md_table(tp) if tp else "Not in a --quick run."}
 
 patient-steps/s = batch x steps / warm wall time (second call, compiled).
 """
@@ -275,7 +463,7 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     brace, torso = jb.load_config(paths["brace"]), jb.load_torso(paths["torso"])
     t0 = time.perf_counter()
     log("[1/4] dynamics cross-check")
-    cc, series, facts = tc.cross_check(brace, torso)
+    cc, series, facts = tc.cross_check(brace, torso, quick=quick)
     gap_facts = {}
     if not quick:
         gap_rows, gap_facts = tc.mjx_gap(brace, torso)
@@ -283,7 +471,7 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     _write_csv(os.path.join(out_dir, "cross_check.csv"), cc)
     plot_cross_check(os.path.join(out_dir, "cross_check.png"), series, tc.DT)
     log(f"[2/4] rigid-limb twin ({time.perf_counter() - t0:.0f} s)")
-    lc, lf = tc.limb_check(brace, torso)
+    lc, lf = tc.limb_check(brace, torso, **(dict(n_states=5, n_steps=300) if quick else {}))
     _write_csv(os.path.join(out_dir, "limb_check.csv"), lc)
     log(f"[3/4] FE torso ({time.perf_counter() - t0:.0f} s)")
     fer = fa.fe_study(brace, quick=quick, log=log)
@@ -291,14 +479,20 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     _write_csv(os.path.join(out_dir, "fe_pressure.csv"), fer["pressure"])
     _write_csv(os.path.join(out_dir, "fe_table4_eq40.csv"), fer["t4"])
     _write_csv(os.path.join(out_dir, "fe_sensitivity.csv"), fer["sensitivity"])
-    plot_fe_force_displacement(os.path.join(out_dir, "fe_force_displacement.png"), fer["base"], fer["singles"])
+    for name in ("static_dynamic", "matrix", "contact", "fixation", "young", "bounds", "paper_pressure"):
+        _write_csv(os.path.join(out_dir, f"fe_{name}.csv"), fer[name])
+    plot_fe_force_displacement(os.path.join(out_dir, "fe_force_displacement.png"), fer)
+    plot_pad_forces(os.path.join(out_dir, "fe_pad_forces.png"), fer, fer["meta"]["params"]["pad_angles_deg"])
+    conv = read_convergence(os.path.join(out_dir, "fe_convergence.csv"))
     with open(os.path.join(out_dir, "fe_meta.json"), "w") as f:
         json.dump(fer["meta"], f, indent=1, default=float)
-    log(f"[4/4] throughput ({time.perf_counter() - t0:.0f} s)")
-    tp = tc.throughput(brace, torso)
-    _write_csv(os.path.join(out_dir, "throughput.csv"), tp)
+    tp = None
+    if not quick:
+        log(f"[4/4] throughput ({time.perf_counter() - t0:.0f} s)")
+        tp = tc.throughput(brace, torso)
+        _write_csv(os.path.join(out_dir, "throughput.csv"), tp)
     wall = time.perf_counter() - t0
-    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, tp, wall, quick)
+    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick)
     log(f"wrote {out_dir}/ in {wall:.0f} s")
     return facts
 

@@ -6,7 +6,7 @@ The patient scan of the paper is not available, so the torso is a parametric ell
 cylinder (`TorsoShape`), meshed with linear tetrahedra and simulated as a MuJoCo 3D flex
 with the paper's material (E = 10 kPa, nu = 0.394, rho = 1250 kg/m^3). Its lowest layers
 (hip and lumbar region, below `pinned_height`) are pinned to ring A (sitting posture).
-18 rectangular pads (6 cm^2 faces) on rings B, C, D touch the torso surface at home.
+18 rectangular pads (6 cm^2 faces) on rings B, C, D just touch the torso at home (see pad_clearance).
 The rings are driven along the paper's -12 mm x cubic by stiff PD position actuators on
 the leg lengths `jb.leg_lengths(cubic(t))`; the contact force on the rings is read from
 the constraint force on their free joints.
@@ -28,6 +28,7 @@ from .mjcf import brace_mjcf
 
 YOUNG, POISSON, DENSITY = 1.0e4, 0.394, 1250.0  # paper Section 2.1
 PAD_AREA = 6e-4  # m^2, paper Section 4.1
+FLEX_RADIUS = 0.002  # m: MuJoCo's flex collision radius (contacts start this far off the mesh)
 
 
 class TorsoShape(NamedTuple):
@@ -63,6 +64,11 @@ class FEParams(NamedTuple):
     pad_size: tuple = (0.02, 0.03)  # tangential x vertical face, m (6 cm^2)
     integrator: str = "discrete"  # MuJoCo 4: flex elasticity needs "discrete" or "Euler"
     moving_rings: tuple = (0, 1, 2)  # rings driven (0, 1, 2 = B, C, D); the others held home
+    # Gap between the mesh surface and a pad's face, m. The flex collides with a radius of
+    # FLEX_RADIUS, so a pad on the surface (0.0, the first version) starts 2 mm deep in
+    # contact (a preload); FLEX_RADIUS makes the pads just touch at home (dist = 0).
+    pad_clearance: float = FLEX_RADIUS
+    young: float = YOUNG  # Pa (the paper's 10 kPa; varied in the E sweep)
 
 
 def torso_mesh(shape: TorsoShape):
@@ -152,7 +158,7 @@ def pad_layout(brace: Brace, shape: TorsoShape, params: FEParams):
             r, nrm = _surface_radius(shape, phi)
             surf = np.array([shape.centre_x + r * np.cos(phi), y, shape.centre_z + r * np.sin(phi)])
             normal = np.array([nrm[0], 0.0, nrm[1]])
-            pads.append((k, surf + 0.5 * params.pad_thickness * normal, normal))
+            pads.append((k, surf + (0.5 * params.pad_thickness + params.pad_clearance) * normal, normal))
     return pads
 
 
@@ -191,10 +197,10 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     pads = pad_layout(brace, shape, params)
     sr = " ".join(f"{x:.17g}" for x in params.solref)
     si = " ".join(f"{x:.17g}" for x in params.solimp)
-    flex = f'''<flexcomp name="torso" type="direct" dim="3" radius="0.002" mass="{mass:.17g}"
+    flex = f'''<flexcomp name="torso" type="direct" dim="3" radius="{FLEX_RADIUS:.17g}" mass="{mass:.17g}"
         point="{" ".join(f"{x:.17g}" for x in pts.ravel())}"
         element="{" ".join(str(int(i)) for i in tets.ravel())}" rgba="0.9 0.75 0.6 0.5">
-      <elasticity young="{YOUNG:.17g}" poisson="{POISSON:.17g}" damping="{params.flex_damping:.17g}"/>
+      <elasticity young="{params.young:.17g}" poisson="{POISSON:.17g}" damping="{params.flex_damping:.17g}"/>
       <contact contype="1" conaffinity="1" condim="3" solref="{sr}" solimp="{si}" selfcollide="none"/>
       <pin id="{" ".join(str(int(i)) for i in pinned)}"/>
     </flexcomp>'''
@@ -209,6 +215,13 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     info = dict(points=pts, tets=tets, mass=mass, volume=volume, pads=pads,
                 pad_geoms=pad_geoms, flex_bodies=flex_bodies, n_pinned=len(pinned))
     return model, info
+
+
+def pad_contact_distances(model, data, pad_geoms):
+    """(n,) `contact.dist` (m, < 0 = penetration) of every pad-torso contact in `data`."""
+    pads = set(int(g) for g in pad_geoms)
+    return np.array([data.contact[i].dist for i in range(data.ncon)
+                     if int(data.contact[i].geom[0]) in pads or int(data.contact[i].geom[1]) in pads])
 
 
 def pad_contact_forces(model, data, pad_geoms):
@@ -238,7 +251,8 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     ring poses, q_des (T, 18), tau (T, 18) actuator forces (N, + pushes the ends apart),
     pad_force (T, 18, 3) force of the torso on each pad ({A}, N), ring_contact (T, 3, 6)
     generalised constraint force on each ring's free joint ([force in {A}, torque in the
-    body frame]), plus `info` of `fe_model`.
+    body frame]), home_dist (n,) contact.dist of the pad contacts at t = 0, plus `info`
+    of `fe_model`.
     """
     import jax.numpy as jnp
 
@@ -266,6 +280,8 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
         data.ctrl[:] = lengths[i]  # the target at the current time (recorded tau consistent)
         if i % record_every == 0:
             mujoco.mj_forward(model, data)
+            if i == 0:
+                home_dist = pad_contact_distances(model, data, info["pad_geoms"])
             q, _ = get_state(brace, data)
             rows["t"].append(data.time)
             rows["q"].append(q)
@@ -280,6 +296,7 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["info"] = info
     out["move_duration"] = params.move_duration
+    out["home_dist"] = home_dist  # contact.dist of the pad contacts at t = 0 (m)
     return out
 
 
