@@ -26,13 +26,20 @@ def run_convergence(out_root="results", levels=(3, 4, 5, 6, 7, 8), config_dir=No
     out_dir = os.path.join(out_root, "mujoco")
     os.makedirs(out_dir, exist_ok=True)
     brace = jb.load_config(jb.config_paths(config_dir)["brace"])
+    path = os.path.join(out_dir, "fe_convergence.csv")
     rows = []
+    if os.path.exists(path):  # keep the levels of earlier runs that this one does not redo
+        with open(path) as f:
+            redo = {f"{n}x{n}x{2 * n}" for n in levels}
+            rows = [{k: (v if k == "mesh" else float(v)) for k, v in r.items()} for r in csv.DictReader(f)
+                    if r["mesh"] not in redo]
     for n in levels:
         t0 = time.perf_counter()
         row = convergence_level(brace, fe.TorsoShape(n_cross=n, n_height=2 * n), fe.FEParams())
         row["runtime_s"] = time.perf_counter() - t0
         rows.append(row)
-        with open(os.path.join(out_dir, "fe_convergence.csv"), "w", newline="") as f:
+        rows.sort(key=lambda r: r["n_vertices"])
+        with open(path, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(COLUMNS))
             w.writeheader()
             for r in rows:

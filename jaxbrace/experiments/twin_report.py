@@ -241,6 +241,10 @@ def _convergence_text(conv):
     worst = max(abs(last[f"change_{n}_pct"]) for n in names) if len(rows) > 1 else float("nan")
     verdict = ("below 5 %: converged to that tolerance" if worst < 5 else
                "above the 5 % target: NOT converged; the change is the uncertainty of every FE stiffness below")
+    n_fine = int(last["mesh"].split("x")[0])
+    a, b = 0.15, 0.10  # TorsoShape defaults (the job uses them)
+    perimeter = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
+    facet_w, facet_h = 100 * perimeter / (4 * n_fine), 100 * 0.5 / (2 * n_fine)
     cols = ["mesh", "n_vertices", "k_fit_T11", "k_fit_T7", "k_fit_T4", "change_T11_pct", "change_T7_pct",
             "change_T4_pct", "k_static_T11", "k_static_T7", "k_static_T4", "runtime_s"]
     return f"""{_md_table(rows, cols)}
@@ -248,8 +252,9 @@ def _convergence_text(conv):
 One ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes (uniform
 refinement; local refinement under the pads was not done). Largest change of a ring's
 stiffness between the last two levels ({conv[-2]['mesh'] if len(conv) > 1 else '-'} -> {last['mesh']}): {worst:.1f} %, {verdict}.
-The stiffness falls with refinement (linear tetrahedra lock: a coarse mesh is too stiff), and
-the 2 x 3 cm pads stay smaller than a surface facet until the finest levels. Run as its own
+The stiffness falls with every refinement (linear tetrahedra lock: a coarse mesh is too
+stiff); at the finest level a surface facet is about {facet_w:.1f} x {facet_h:.1f} cm (perimeter / 4n x
+H / 2n) against the 2 x 3 cm pads, so the pads are still barely resolved. Run as its own
 job (`python -m jaxbrace.experiments.fe_convergence`), not inside `jaxbrace twin`: the
 finest level costs minutes per run on 2 cores.
 """
@@ -268,6 +273,10 @@ def _fe_text(fer, conv):
     c_old, c_new = fer["contact"]
     fix = fer["fixation"]
     fix_ratio = [fix[-1][f"one_ring_{n}"] / fix[0][f"one_ring_{n}"] for n in ("T11", "T7", "T4")]
+    same = [r["fixation"] for r in fix[1:] if r["n_pinned"] == fix[0]["n_pinned"]]
+    same_pins = (f"{', '.join(same)}: the mesh's layers are {sh['height'] / sh['n_height'] * 100:.2f} cm apart, so this "
+                 f"height pins the same {fix[0]['n_pinned']} vertices as the default (an identical model): the "
+                 f"fixation can only be varied in steps of one mesh layer here." if same else "")
     b = fer["bounds"]
     pp = fer["paper_pressure"]
     yr = fer["young"]
@@ -294,7 +303,7 @@ def _fe_text(fer, conv):
         if "E_for_invivo_kPa" in fer["young"][0]:
             e_conv = [r["E_for_paper_t3_kPa"] * f ** (-1 / r["loglog_slope"]) for r, f in zip(fer["young"], factors)]
             factor_text += (f" Corrected by it (k ~ E^slope), the moduli that give the paper's Table 3 values on the "
-                            f"finest mesh are {', '.join(f'{e:.0f}' for e in e_conv)} kPa (T11, T7, T4).")
+                            f"finest mesh (itself not converged) are {', '.join(f'{e:.0f}' for e in e_conv)} kPa (T11, T7, T4).")
     return f"""## 3. MB-FE-style torso (paper Sections 2.1, 4.1, 4.2)
 
 Torso (`fe_torso.TorsoShape`): elliptic cylinder along y, semi-axes a = {sh['half_width']} m (x),
@@ -362,7 +371,7 @@ keep pushing back until they unload). Everything else in this report is without 
 {_md_table(fix)}
 
 Pinned to ~L1 instead of below 7 cm, the one-ring stiffness changes by a factor
-{', '.join(f'{r:.2f}' for r in fix_ratio)} (T11, T7, T4). Ring heights in {{A}}: {', '.join(f'{y:.3f}' for y in meta['ring_y_m'])} m; L1 and L3 taken as 2 and 4
+{', '.join(f'{r:.2f}' for r in fix_ratio)} (T11, T7, T4). {same_pins} Ring heights in {{A}}: {', '.join(f'{y:.3f}' for y in meta['ring_y_m'])} m; L1 and L3 taken as 2 and 4
 vertebral levels (~3.5 cm each) below T11 (no scan: an assumption).
 
 ### 3.6 What the paper's number implies
