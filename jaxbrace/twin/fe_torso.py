@@ -1,10 +1,12 @@
-"""MB-FE-style torso in MuJoCo C (paper Section 2.1 / 4.1), with the brace of `mjcf`.
+"""MB-FE-style torso in MuJoCo C (paper Section 2.1 / 4.1), with the brace of `mjcf`: model
+building and the experiment as a simulation. Its analysis (stiffness fits, pressures, the
+Eq. (40) pipeline) is in `jaxbrace.experiments.fe_analysis`.
 
 The patient scan of the paper is not available, so the torso is a parametric elliptic
 cylinder (`TorsoShape`), meshed with linear tetrahedra and simulated as a MuJoCo 3D flex
 with the paper's material (E = 10 kPa, nu = 0.394, rho = 1250 kg/m^3). Its lowest layers
 (hip and lumbar region, below `pinned_height`) are pinned to ring A (sitting posture).
-18 rectangular pads (6 cm^2 faces) on rings B, C, D touch the torso surface at home.
+18 rectangular pads (6 cm^2 faces) on rings B, C, D just touch the torso at home (see pad_clearance).
 The rings are driven along the paper's -12 mm x cubic by stiff PD position actuators on
 the leg lengths `jb.leg_lengths(cubic(t))`; the contact force on the rings is read from
 the constraint force on their free joints.
@@ -26,6 +28,7 @@ from .mjcf import brace_mjcf
 
 YOUNG, POISSON, DENSITY = 1.0e4, 0.394, 1250.0  # paper Section 2.1
 PAD_AREA = 6e-4  # m^2, paper Section 4.1
+FLEX_RADIUS = 0.002  # m: MuJoCo's flex collision radius (contacts start this far off the mesh)
 
 
 class TorsoShape(NamedTuple):
@@ -61,6 +64,11 @@ class FEParams(NamedTuple):
     pad_size: tuple = (0.02, 0.03)  # tangential x vertical face, m (6 cm^2)
     integrator: str = "discrete"  # MuJoCo 4: flex elasticity needs "discrete" or "Euler"
     moving_rings: tuple = (0, 1, 2)  # rings driven (0, 1, 2 = B, C, D); the others held home
+    # Gap between the mesh surface and a pad's face, m. The flex collides with a radius of
+    # FLEX_RADIUS, so a pad on the surface (0.0, the first version) starts 2 mm deep in
+    # contact (a preload); FLEX_RADIUS makes the pads just touch at home (dist = 0).
+    pad_clearance: float = FLEX_RADIUS
+    young: float = YOUNG  # Pa (the paper's 10 kPa; varied in the E sweep)
 
 
 def torso_mesh(shape: TorsoShape):
@@ -150,7 +158,7 @@ def pad_layout(brace: Brace, shape: TorsoShape, params: FEParams):
             r, nrm = _surface_radius(shape, phi)
             surf = np.array([shape.centre_x + r * np.cos(phi), y, shape.centre_z + r * np.sin(phi)])
             normal = np.array([nrm[0], 0.0, nrm[1]])
-            pads.append((k, surf + 0.5 * params.pad_thickness * normal, normal))
+            pads.append((k, surf + (0.5 * params.pad_thickness + params.pad_clearance) * normal, normal))
     return pads
 
 
@@ -193,10 +201,10 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     pads = pad_layout(brace, shape, params)
     sr = " ".join(f"{x:.17g}" for x in params.solref)
     si = " ".join(f"{x:.17g}" for x in params.solimp)
-    flex = f'''<flexcomp name="torso" type="direct" dim="3" radius="0.002" mass="{mass:.17g}"
+    flex = f'''<flexcomp name="torso" type="direct" dim="3" radius="{FLEX_RADIUS:.17g}" mass="{mass:.17g}"
         point="{" ".join(f"{x:.17g}" for x in pts.ravel())}"
         element="{" ".join(str(int(i)) for i in tets.ravel())}" rgba="0.9 0.75 0.6 0.5">
-      <elasticity young="{YOUNG:.17g}" poisson="{POISSON:.17g}" damping="{params.flex_damping:.17g}"/>
+      <elasticity young="{params.young:.17g}" poisson="{POISSON:.17g}" damping="{params.flex_damping:.17g}"/>
       <contact contype="1" conaffinity="1" condim="3" solref="{sr}" solimp="{si}" selfcollide="none"/>
       <pin id="{" ".join(str(int(i)) for i in pinned)}"/>
     </flexcomp>'''
@@ -213,7 +221,14 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     return model, info
 
 
-def _pad_contact_forces(model, data, pad_geoms):
+def pad_contact_distances(model, data, pad_geoms):
+    """(n,) `contact.dist` (m, < 0 = penetration) of every pad-torso contact in `data`."""
+    pads = set(int(g) for g in pad_geoms)
+    return np.array([data.contact[i].dist for i in range(data.ncon)
+                     if int(data.contact[i].geom[0]) in pads or int(data.contact[i].geom[1]) in pads])
+
+
+def pad_contact_forces(model, data, pad_geoms):
     """(n_pads, 3) world force that the torso exerts on each pad (sum over its contacts)."""
     index = {int(g): p for p, g in enumerate(pad_geoms)}
     out = np.zeros((len(pad_geoms), 3))
@@ -240,7 +255,8 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     ring poses, q_des (T, 18), tau (T, 18) actuator forces (N, + pushes the ends apart),
     pad_force (T, 18, 3) force of the torso on each pad ({A}, N), ring_contact (T, 3, 6)
     generalised constraint force on each ring's free joint ([force in {A}, torque in the
-    body frame]), plus `info` of `fe_model`.
+    body frame]), home_dist (n,) contact.dist of the pad contacts at t = 0, plus `info`
+    of `fe_model`.
     """
     import jax.numpy as jnp
 
@@ -268,12 +284,14 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
         data.ctrl[:] = lengths[i]  # the target at the current time (recorded tau consistent)
         if i % record_every == 0:
             mujoco.mj_forward(model, data)
+            if i == 0:
+                home_dist = pad_contact_distances(model, data, info["pad_geoms"])
             q, _ = get_state(brace, data)
             rows["t"].append(data.time)
             rows["q"].append(q)
             rows["q_des"].append(q_des_all[i])
             rows["tau"].append(data.actuator_force.copy())
-            rows["pad_force"].append(_pad_contact_forces(model, data, info["pad_geoms"]))
+            rows["pad_force"].append(pad_contact_forces(model, data, info["pad_geoms"]))
             rows["ring_contact"].append(np.stack([data.qfrc_constraint[a:a + 6] for a in dof]))
         if i < n_steps:
             mujoco.mj_step(model, data)
@@ -282,6 +300,7 @@ def run_fe_experiment(brace: Brace, shape: TorsoShape = TorsoShape(), params: FE
     out = {k: np.asarray(v) for k, v in rows.items()}
     out["info"] = info
     out["move_duration"] = params.move_duration
+    out["home_dist"] = home_dist  # contact.dist of the pad contacts at t = 0 (m)
     return out
 
 
@@ -294,89 +313,5 @@ def jax_vmap_lengths(brace, qs):
     return jax.jit(jax.vmap(lambda q: leg_lengths(brace, q)))(qs)
 
 
-def fit_stiffness(displacement, force):
-    """Least-squares line force = k displacement + c (the paper's linear fit in MATLAB's CFT).
-
-    Args: displacement (T,) m, force (T,) N, both signed along x (force on the torso).
-    Returns (k N/m, half-width of its 95 % confidence interval N/m, c N).
-    """
-    x, f = np.asarray(displacement, float), np.asarray(force, float)
-    if x.shape != f.shape or x.ndim != 1 or len(x) < 3:
-        raise ValueError(f"need two equal (T,) arrays with T >= 3, got {x.shape}, {f.shape}")
-    if np.ptp(x) == 0.0:  # a ring that did not move: no slope
-        return float("nan"), float("nan"), float(np.mean(f))
-    a = np.stack([x, np.ones_like(x)], axis=1)
-    coef, res, *_ = np.linalg.lstsq(a, f, rcond=None)
-    dof = len(x) - 2
-    sigma2 = float(np.sum((a @ coef - f) ** 2)) / dof
-    cov = sigma2 * np.linalg.inv(a.T @ a)
-    return float(coef[0]), float(1.96 * np.sqrt(cov[0, 0])), float(coef[1])
-
-
-def interaction_x(run):
-    """(T, 3) x force (N) that the brace exerts on the torso at rings B, C, D (= -pads' force)."""
-    t = len(run["t"])
-    return -run["pad_force"].reshape(t, 3, 6, 3).sum(axis=2)[..., 0]
-
-
-def stiffness_table(run, against="measured"):
-    """Per ring (3,) of (k, ci95, c) from force on the torso vs ring x displacement.
-
-    against: "measured" (ring displacement in MuJoCo) or "desired" (the cubic, as the paper).
-    """
-    f = interaction_x(run)
-    x = run["q"][:, 0::6] if against == "measured" else run["q_des"][:, 0::6]
-    return [fit_stiffness(x[:, k], f[:, k]) for k in range(3)]
-
-
-def pressure_table(run):
-    """Per ring: paper-style pressure mean_t |F_x| / 6 cm^2, peak pad pressure (peak normal
-    force of one pad / 6 cm^2) and peak mean pressure over the pads in contact (kPa)."""
-    t = len(run["t"])
-    normals = np.array([p[2] for p in run["info"]["pads"]]).reshape(3, 6, 3)
-    pf = run["pad_force"].reshape(t, 3, 6, 3)
-    normal_force = np.einsum("tkpi,kpi->tkp", pf, normals)  # >= 0 when pressed
-    fx = np.abs(interaction_x(run))
-    rows = []
-    for k in range(3):
-        n_contact = np.maximum((normal_force[:, k] > 1e-3).sum(axis=1), 1)
-        rows.append(dict(
-            paper_style_kpa=float(fx[:, k].mean() / PAD_AREA / 1e3),
-            peak_pad_kpa=float(normal_force[:, k].max() / PAD_AREA / 1e3),
-            peak_contact_mean_kpa=float((normal_force[:, k].sum(axis=1) / (n_contact * PAD_AREA)).max() / 1e3),
-            peak_force_n=float(fx[:, k].max()),
-        ))
-    return rows
-
-
-def eq40_wrench(brace, torso_free, run, motion="desired"):
-    """Paper Eq. (40): F_e = J^T tau - M qdd - C qd - G from the MuJoCo actuator forces.
-
-    motion: "desired" (the cubic q, qd, qdd, as the paper) or "measured" (MuJoCo ring poses,
-    qd and qdd by central differences). Returns (T, 18) generalised wrench on the torso.
-    """
-    import jax
-    import jax.numpy as jnp
-
-    from .._dynamics import coriolis_forces, gravity_forces, mass_matrix
-    from .._kinematics import jacobian
-    from .._trajectory import cubic_trajectory
-
-    t = jnp.asarray(run["t"])
-    if motion == "desired":
-        target = jnp.asarray(run["q_des"][-1])
-        # The cubic is exactly recovered from its end point and duration.
-        duration = float(run["move_duration"])
-        q, qd, qdd = cubic_trajectory(target, duration, t)
-    elif motion == "measured":
-        q = jnp.asarray(run["q"])
-        qd = jnp.gradient(q, t, axis=0)
-        qdd = jnp.gradient(qd, t, axis=0)
-    else:
-        raise ValueError(f"motion must be 'desired' or 'measured', got {motion!r}")
-
-    def one(q, qd, qdd, tau):
-        return (jacobian(brace, q).T @ tau - mass_matrix(brace, q) @ qdd
-                - coriolis_forces(brace, q, qd) - gravity_forces(brace, q))
-
-    return np.asarray(jax.jit(jax.vmap(one))(q, qd, qdd, jnp.asarray(run["tau"])))
+# The name the first version used (kept for callers such as a MuJoCo + FE plant).
+_pad_contact_forces = pad_contact_forces
