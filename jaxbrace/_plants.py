@@ -183,12 +183,12 @@ class FEPlant:
         self._mj = mujoco
 
     def _truth(self, state):
-        from .twin.fe_torso import _pad_contact_forces
+        from .twin.fe_torso import pad_contact_forces
         from .twin.simulate import get_state
 
         data = state.data
         q, qd = get_state(self.brace, data)
-        pad_force = _pad_contact_forces(self.model, data, self.info["pad_geoms"])  # torso on pad
+        pad_force = pad_contact_forces(self.model, data, self.info["pad_geoms"])  # torso on pad
         state.pad_force = pad_force
         pad_pos = data.geom_xpos[self.info["pad_geoms"]].reshape(3, 6, 3)
         ring_pos = data.xpos[1:4]

@@ -314,4 +314,3 @@ def jax_vmap_lengths(brace, qs):
 
 
 # The name the first version used (kept for callers such as a MuJoCo + FE plant).
-_pad_contact_forces = pad_contact_forces
