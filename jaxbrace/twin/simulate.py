@@ -229,7 +229,8 @@ def _mjx_qacc(m, d, brace, torso, qpos, qvel, tau):
     d = d.replace(qpos=qpos, qvel=qvel, ctrl=tau)
     if torso is not None:
         d = d.replace(xfrc_applied=torso_xfrc(brace, torso, qpos, qvel, nbody=m.nbody))
-    return mjx.forward(m, d).qacc
+    with jax.numpy_dtype_promotion("standard"):  # MJX's own code mixes bools and floats
+        return mjx.forward(m, d).qacc
 
 
 def mjx_step(m, d, brace: Brace, torso: Torso | None, tau, torso_mode: str = "stage"):
@@ -249,7 +250,8 @@ def mjx_step(m, d, brace: Brace, torso: Torso | None, tau, torso_mode: str = "st
         d = d.replace(ctrl=tau)
         if torso is not None:
             d = d.replace(xfrc_applied=torso_xfrc(brace, torso, d.qpos, d.qvel, nbody=m.nbody))
-        return mjx.step(m, d)
+        with jax.numpy_dtype_promotion("standard"):
+            return mjx.step(m, d)
     qpos0, qvel0 = d.qpos, d.qvel
 
     def rate(disp, qvel):
