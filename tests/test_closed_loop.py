@@ -97,6 +97,7 @@ def test_force_tracking_removes_the_steady_state_position_error(params):
     assert np.all(np.asarray(m.position_final_error_pct) < 0.5)
 
 
+@pytest.mark.slow  # the same claim at a shorter horizon: test_tuning_model.py (rev mode vs FD)
 def test_gradient_wrt_npic_gains_matches_central_differences(params):
     scenario = BASE._replace(controller="npic")
 

@@ -24,16 +24,29 @@ def setup():
     return cfg, base, spec
 
 
-def test_fwd_and_rev_gradients_match_finite_differences(setup):
+@pytest.fixture(scope="module")
+def nominal_objective(setup):
     cfg, base, spec = setup
     sc = C.scenario(cfg, "npic", n_steps=N_STEPS)
     f = O.make_objective(base, sc, spec, cfg)
     u0 = P.to_unit(spec, P.get(spec, base.controller))
-    (l_rev, aux), g_rev = O.value_and_grad(f, "rev")(u0)
+    return f, u0, sc
+
+
+@pytest.mark.slow
+def test_fwd_mode_gradient_equals_rev_mode(nominal_objective):
+    f, u0, _ = nominal_objective
+    (l_rev, _), g_rev = O.value_and_grad(f, "rev")(u0)
     (l_fwd, _), g_fwd = O.value_and_grad(f, "fwd")(u0)
-    assert float(aux["n_diverged"]) == 0
     np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-10)
+
+
+def test_rev_gradient_matches_finite_differences(setup, nominal_objective):
+    cfg, base, spec = setup
+    f, u0, sc = nominal_objective
+    (l_rev, aux), g_rev = O.value_and_grad(f, "rev")(u0)
+    assert float(aux["n_diverged"]) == 0
     loss = jax.jit(lambda u: f(u)[0])
     h = 1e-5
     for i in (0, 4, 8):  # K1, K2, K3 of rings B, C, D
