@@ -22,7 +22,6 @@ What is measured:
     measured dgemm rate that the single and batched runs reach.
 """
 
-import argparse
 import datetime
 import json
 import os
@@ -578,16 +577,12 @@ def _readme(res):
     return "\n".join(lines)
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m jaxbrace.experiments.bench",
-                                 description="Benchmark the closed-loop step beside its peers.")
-    ap.add_argument("--out", default="results", help="output root (writes <out>/bench/)")
-    ap.add_argument("--quick", action="store_true", help="smaller sizes, no Numba, no 10k batch (~2 min)")
-    ap.add_argument("--devices", type=int, default=None, help="XLA CPU devices (default: one per core)")
-    args = ap.parse_args(argv)
-    run_bench(args.out, quick=args.quick, devices=args.devices,
-              log=lambda s: print(s, file=sys.stderr, flush=True))
+def main(argv=None) -> int:
+    """`python -m jaxbrace.experiments.bench`: the same as `jaxbrace bench` (flags and checks)."""
+    from .cli import command_main
+
+    return command_main("bench")(argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -137,6 +137,14 @@ def run(args) -> int:
     return 0
 
 
+def command_main(command: str):
+    """`main(argv)` of an experiment module (`python -m jaxbrace.experiments.X`): the same
+    as `jaxbrace COMMAND`, flags and checks included."""
+    def module_main(argv=None) -> int:
+        return main([command, *(sys.argv[1:] if argv is None else argv)])
+    return module_main
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     import jaxbrace as jb

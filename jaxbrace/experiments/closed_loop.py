@@ -16,7 +16,6 @@ on the leg lengths, `twin.fe_torso.run_fe_experiment`, slope of the pads' force 
 ring's measured displacement).
 """
 
-import argparse
 import csv
 import json
 import time
@@ -355,15 +354,12 @@ def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print)
     return summary
 
 
-def main(argv=None):
-    ap = argparse.ArgumentParser(prog="python -m jaxbrace.experiments.closed_loop", description="PIC and NPIC (gain set 1) closed around the FE torso, and the "
-                                 "controller's model mismatch on the analytic plant (writes <out>/closed_loop/).")
-    ap.add_argument("--out", default="results", help="root of the results tree (writes closed_loop/)")
-    ap.add_argument("--config", default=None, help="folder of TOML files overriding the packaged configs")
-    ap.add_argument("--quick", action="store_true", help="coarse FE mesh, shorter runs")
-    args = ap.parse_args(argv)
-    run_closed_loop(args.out, args.config, args.quick, log=lambda m: print(m, flush=True))
+def main(argv=None) -> int:
+    """`python -m jaxbrace.experiments.closed_loop`: the same as `jaxbrace closed-loop` (flags and checks)."""
+    from .cli import command_main
+
+    return command_main("closed-loop")(argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

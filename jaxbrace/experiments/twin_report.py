@@ -506,16 +506,12 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     return facts
 
 
-def main(argv=None):
-    import argparse
+def main(argv=None) -> int:
+    """`python -m jaxbrace.experiments.twin_report`: the same as `jaxbrace twin` (flags and checks)."""
+    from .cli import command_main
 
-    parser = argparse.ArgumentParser(prog="jaxbrace twin", description="Regenerate <out>/mujoco/ (MuJoCo twin).")
-    parser.add_argument("--out", default="results", help="root of the results tree (writes <out>/mujoco/)")
-    parser.add_argument("--config", default=None, help="folder of TOML files overriding the packaged configs")
-    parser.add_argument("--quick", action="store_true", help="shorter variant set (about 1-2 min)")
-    args = parser.parse_args(argv)
-    run_twin(args.out, args.config, args.quick, log=lambda m: print(m, flush=True))
+    return command_main("twin")(argv)
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -3,4 +3,4 @@
 from jaxbrace.experiments.twin_report import main
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())
