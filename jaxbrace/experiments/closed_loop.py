@@ -27,6 +27,8 @@ import jaxbrace as jb
 from jaxbrace import twin
 from jaxbrace.twin import fe_torso
 
+from . import fe_analysis
+
 RINGS = ("B", "C", "D")
 FE_COLUMNS = ["case", "ring", "controller", "fe_effective_stiffness_n_per_m", "predicted_final_error_pct",
               "position_final_error_pct", "stiffness_estimate_n_per_m", "peak_pad_pressure_kpa", "status"]
@@ -49,7 +51,7 @@ def fe_effective_stiffness(brace, shape, moving, move, hold, dt):
     displacement, open loop (PD on the leg lengths), with the rings `moving` driven."""
     params = fe_torso.FEParams(move_duration=move, hold=hold, timestep=dt, moving_rings=tuple(moving))
     run = fe_torso.run_fe_experiment(brace, shape, params)
-    return np.array([row[0] for row in fe_torso.stiffness_table(run, against="measured")])
+    return np.array([row[0] for row in fe_analysis.stiffness_table(run, against="measured")])
 
 
 def run_fe_case(base, brace, shape, moving, controller, gains, move, hold, dt):
