@@ -82,8 +82,8 @@ def run_hold(out_root="results", config_dir=None):
         f"- Hold forces at the target: {float(jnp.min(taus[-1])):.2f} to {float(jnp.max(taus[-1])):.2f} N.",
         f"- Linearised open-loop growth rate at the held pose: {growth:.2f} 1/s "
         f"({'unstable' if growth > 0 else 'stable'}).",
-        f"- Largest translation error: {err_mm.max():.3g} mm; first above 1 mm at "
-        (f"t = {t_leave:.3f} s." if t_leave is not None else "never."),
+        f"- Largest translation error: {err_mm.max():.3g} mm; first above 1 mm "
+        + (f"at t = {t_leave:.3f} s." if t_leave is not None else "never."),
         "",
         f"The forces are right: during the move the rollout tracks the desired motion to "
         f"{err_mm[t <= sc['move_duration']].max() * 1e3:.3g} um",
