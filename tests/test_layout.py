@@ -66,3 +66,21 @@ def test_every_command_takes_out_config_devices(command):
     argv = [command] + (["all"] if command == "tune" else [])
     args = parser.parse_args(argv + ["--out", "somewhere", "--devices", "2"])
     assert str(args.out) == "somewhere" and args.devices == 2 and args.config is None
+
+
+@pytest.mark.parametrize("job, first", [("pareto", "jaxbrace tune landscape"), ("report", "jaxbrace tune all"),
+                                        ("mc", "jaxbrace tune tune")])
+def test_a_missing_prerequisite_is_one_line_naming_the_command(job, first, tmp_path, capsys):
+    from jaxbrace.experiments.cli import main
+
+    assert main(["tune", job, "--out", str(tmp_path), "--devices", "2"]) == 2
+    errors = [line for line in capsys.readouterr().err.splitlines() if line.startswith("jaxbrace tune:")]
+    assert len(errors) == 1 and f"`{first}`" in errors[0], errors
+
+
+def test_out_pointing_at_a_file_is_a_usage_error(tmp_path, capsys):
+    target = tmp_path / "file.txt"
+    target.write_text("x")
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["reproduce", "--out", str(target)])
+    assert exit_.value.code == 2 and "is a file" in capsys.readouterr().err

@@ -71,7 +71,10 @@ def run_jobs(job, out_root="results", config_dir=None, quick=False, seed=None, r
     import faulthandler
     import signal
     if hasattr(signal, "SIGUSR1"):  # `kill -USR1 <pid>` prints every thread's stack (hangs)
-        faulthandler.register(signal.SIGUSR1, all_threads=True)
+        try:
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
+        except (ValueError, OSError):  # stderr without a file descriptor (embedded, captured)
+            pass
     jobs = JOBS if job == "all" else (job,)
     import jax
 
