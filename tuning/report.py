@@ -10,6 +10,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxbrace as jb  # noqa: E402
+from jaxbrace.experiments.files import write_text_atomic  # noqa: E402
 
 from . import findings as F  # noqa: E402
 
@@ -778,5 +779,5 @@ def write_report(out, summary):
     figs = [name for name in FIGURES if (out / name).exists()]
     if figs:
         text += "\n## Figures\n\n" + "\n\n".join(f"![{n}]({n})" for n in figs) + "\n"
-    (out / "REPORT.md").write_text(text)
+    write_text_atomic(out / "REPORT.md", text)
     return text

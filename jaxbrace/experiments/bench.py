@@ -23,7 +23,6 @@ What is measured:
 """
 
 import datetime
-import json
 import os
 import platform
 import re
@@ -187,6 +186,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     import jax.numpy as jnp
 
     from jaxbrace import twin
+    from .files import write_json, write_text_atomic
     from .peers import numba_loop, numpy_loop
 
     pick = 1 if quick else 0
@@ -391,9 +391,9 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     res["bench_wall_s"] = time.perf_counter() - t_start
     out = Path(out_root) / "bench"
     out.mkdir(parents=True, exist_ok=True)
-    (out / "bench.json").write_text(json.dumps(res, indent=1))
+    write_json(out / "bench.json", res)
     _plot(res, out / "bench.png")
-    (out / "README.md").write_text(_readme(res))
+    write_text_atomic(out / "README.md", _readme(res))
     log(f"wrote {out}/bench.json, README.md, bench.png ({res['bench_wall_s']:.0f} s)")
     return res
 

@@ -16,8 +16,6 @@ on the leg lengths, `twin.fe_torso.run_fe_experiment`, slope of the pads' force 
 ring's measured displacement).
 """
 
-import csv
-import json
 import time
 from pathlib import Path
 
@@ -28,6 +26,7 @@ from jaxbrace import twin
 from jaxbrace.twin import fe_torso
 
 from . import fe_analysis
+from .files import write_csv, write_json, write_text_atomic
 
 RINGS = ("B", "C", "D")
 FE_COLUMNS = ["case", "ring", "controller", "fe_effective_stiffness_n_per_m", "predicted_final_error_pct",
@@ -107,15 +106,6 @@ def run_mismatch(base, scenario, gain_set1, log):
                 final_impedance_error_pct=float(np.mean(np.abs(theta - desired) / desired) * 100),
                 peak_actuator_force_n=float(m.peak_actuator_force)))
     return rows
-
-
-def _write_csv(path, rows, columns=None):
-    columns = columns or list(rows[0])
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=columns)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: (f"{row[k]:.6g}" if isinstance(row[k], float) else row[k]) for k in columns})
 
 
 def _plots(out, fe_runs, pad_area):
@@ -286,7 +276,7 @@ def _report(path, summary):
         "(`--quick`: coarse FE mesh, shorter runs).",
         "",
     ]
-    path.write_text("\n".join(lines))
+    write_text_atomic(path, "\n".join(lines))
 
 
 def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print):
@@ -334,12 +324,12 @@ def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print)
                                         signed_final_error_pct=100 * (-0.012 - x_end) / -0.012,
                                         position_final_error_pct=fe_rows[-1]["position_final_error_pct"],
                                         fe_effective_stiffness_n_per_m=k_eff))
-    _write_csv(out / "fe_torso.csv", fe_rows, FE_COLUMNS)
+    write_csv(out / "fe_torso.csv", fe_rows, columns=FE_COLUMNS)
 
     log("[5/5] model mismatch on the analytic plant")
     mismatch_sc = scenario._replace(n_steps=2000) if quick else scenario
     mm_rows = run_mismatch(base, mismatch_sc, set1, log)
-    _write_csv(out / "mismatch.csv", mm_rows)
+    write_csv(out / "mismatch.csv", mm_rows)
     _plots(out, fe_runs, fe_torso.PAD_AREA)
 
     summary = dict(
@@ -350,7 +340,7 @@ def run_closed_loop(out_root="results", config_dir=None, quick=False, log=print)
         mismatch_scenario=dict(n_steps=mismatch_sc.n_steps, dt=mismatch_sc.dt, integrator=mismatch_sc.integrator),
         seconds=time.time() - start,
     )
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    write_json(out / "summary.json", summary)
     _report(out / "REPORT.md", summary)
     log(f"done in {summary['seconds']:.0f} s: {out}/")
     return summary

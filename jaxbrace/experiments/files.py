@@ -72,20 +72,21 @@ def _plain(o):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
-def write_json(path, obj, indent=1):
-    write_text_atomic(path, json.dumps(obj, indent=indent, default=_plain))
+def write_json(path, obj, indent=1, default=_plain):
+    write_text_atomic(path, json.dumps(obj, indent=indent, default=default))
 
 
-def write_csv(path, rows, float_format: str | None = "{:.6g}"):
-    """rows: list of dicts; columns in order of first appearance. float_format=None writes
-    floats as Python's repr (round-trips exactly)."""
-    keys = []
-    for row in rows:
+def write_csv(path, rows, float_format: str | None = "{:.6g}", columns=None):
+    """rows: list of dicts; columns: the ones to write (default: every key, in order of
+    first appearance). float_format=None writes floats as Python's repr (round-trips exactly)."""
+    keys = list(columns) if columns is not None else []
+    for row in rows if columns is None else ():
         keys += [k for k in row if k not in keys]
     buf = io.StringIO(newline="")
     w = csv.DictWriter(buf, fieldnames=keys, lineterminator="\r\n")
     w.writeheader()
     for row in rows:
+        row = {k: row.get(k, "") for k in keys}
         if float_format is not None:
             row = {k: (float_format.format(v) if isinstance(v, float) else v) for k, v in row.items()}
         w.writerow(row)

@@ -9,9 +9,19 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxbrace import (
-    State, config_paths, cubic_trajectory, inverse_dynamics, leg_lengths, load_config, load_scenario_dict,
-    load_torso, open_loop_growth_rate, rollout,
+    State,
+    config_paths,
+    cubic_trajectory,
+    inverse_dynamics,
+    leg_lengths,
+    load_config,
+    load_scenario_dict,
+    load_torso,
+    open_loop_growth_rate,
+    rollout,
 )
+
+from .files import write_text_atomic
 
 
 def run_hold(out_root="results", config_dir=None):
@@ -100,7 +110,7 @@ def run_hold(out_root="results", config_dir=None):
     for k in range(3):
         lines.append(f"| SGP {k + 1} home | " + " | ".join(f"{x:.2f}" for x in lengths[6 * k:6 * k + 6]) + " |")
         lines.append(f"| SGP {k + 1} at -12 mm | " + " | ".join(f"{x:.2f}" for x in target_lengths[6 * k:6 * k + 6]) + " |")
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    write_text_atomic(out / "summary.md", "\n".join(lines) + "\n")
     print(f"wrote {out}/hold.csv, hold.png, summary.md; growth rate {growth:.2f} 1/s", flush=True)
     return dict(growth_rate=growth, max_error_mm=float(err_mm.max()), t_leave=t_leave,
                 q_target=q_target)

@@ -9,6 +9,7 @@ import numpy as np
 from jaxbrace import CONTACT_AREA_M2
 
 from . import reproduction_verdicts as V
+from .files import write_text_atomic
 from .paper import IN_VIVO_STIFFNESS as IN_VIVO
 from .paper import TABLE4_EQ40_MEAN as PAPER_TABLE4
 
@@ -287,4 +288,4 @@ def write_report(path, summary, params, gain_sets, scenario):
         f"({f_full:.1f} N, {f_full / CONTACT_AREA_M2 / 1e3:.0f} kPa as force / {CONTACT_AREA_M2 * 1e4:g} cm^2).",
         "",
     ]
-    path.write_text("\n".join(lines) + "\n")
+    write_text_atomic(path, "\n".join(lines) + "\n")

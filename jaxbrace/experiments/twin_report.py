@@ -6,29 +6,24 @@ report's prose comes from this run.
 """
 
 import csv
-import json
 import os
 import time
 
 import numpy as np
 
 import jaxbrace as jb
+from jaxbrace.twin import fe_torso as fe
+from jaxbrace.twin.limbs import AXIAL_INERTIA_FRACTION
 
 from . import fe_analysis as fa
 from . import twin_checks as tc
-from jaxbrace.twin.limbs import AXIAL_INERTIA_FRACTION
-
-from jaxbrace.twin import fe_torso as fe
-
-from .paper import FE_MEAN_PRESSURE_PRINTED_KPA, IN_VIVO_STIFFNESS, LEVELS, LITERATURE_PRESSURE_RANGE_KPA
-
-
-def _write_csv(path, rows):
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0].keys()))
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+from .files import write_csv, write_json, write_text_atomic
+from .paper import (
+    FE_MEAN_PRESSURE_PRINTED_KPA,
+    IN_VIVO_STIFFNESS,
+    LEVELS,
+    LITERATURE_PRESSURE_RANGE_KPA,
+)
 
 
 def _fmt(x, nd=3):
@@ -456,8 +451,7 @@ Code: `jaxbrace/twin/` (models, rollouts), `jaxbrace/experiments/twin_checks.py`
 
 patient-steps/s = batch x steps / warm wall time (second call, compiled).
 """
-    with open(os.path.join(out_dir, "REPORT.md"), "w") as f:
-        f.write(text)
+    write_text_atomic(os.path.join(out_dir, "REPORT.md"), text)
 
 
 def run_twin(out_root="results", config_dir=None, quick=False, log=print):
@@ -477,29 +471,28 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
     if not quick:
         gap_rows, gap_facts = tc.mjx_gap(brace, torso)
         cc = cc + gap_rows
-    _write_csv(os.path.join(out_dir, "cross_check.csv"), cc)
+    write_csv(os.path.join(out_dir, "cross_check.csv"), cc)
     plot_cross_check(os.path.join(out_dir, "cross_check.png"), series, tc.DT)
     log(f"[2/4] rigid-limb twin ({time.perf_counter() - t0:.0f} s)")
     lc, lf = tc.limb_check(brace, torso, **(dict(n_states=5, n_steps=300) if quick else {}))
-    _write_csv(os.path.join(out_dir, "limb_check.csv"), lc)
+    write_csv(os.path.join(out_dir, "limb_check.csv"), lc)
     log(f"[3/4] FE torso ({time.perf_counter() - t0:.0f} s)")
     fer = fa.fe_study(brace, quick=quick, log=log)
-    _write_csv(os.path.join(out_dir, "fe_table3_stiffness.csv"), fer["t3"])
-    _write_csv(os.path.join(out_dir, "fe_pressure.csv"), fer["pressure"])
-    _write_csv(os.path.join(out_dir, "fe_table4_eq40.csv"), fer["t4"])
-    _write_csv(os.path.join(out_dir, "fe_sensitivity.csv"), fer["sensitivity"])
+    write_csv(os.path.join(out_dir, "fe_table3_stiffness.csv"), fer["t3"])
+    write_csv(os.path.join(out_dir, "fe_pressure.csv"), fer["pressure"])
+    write_csv(os.path.join(out_dir, "fe_table4_eq40.csv"), fer["t4"])
+    write_csv(os.path.join(out_dir, "fe_sensitivity.csv"), fer["sensitivity"])
     for name in ("static_dynamic", "matrix", "contact", "fixation", "young", "bounds", "paper_pressure"):
-        _write_csv(os.path.join(out_dir, f"fe_{name}.csv"), fer[name])
+        write_csv(os.path.join(out_dir, f"fe_{name}.csv"), fer[name])
     plot_fe_force_displacement(os.path.join(out_dir, "fe_force_displacement.png"), fer)
     plot_pad_forces(os.path.join(out_dir, "fe_pad_forces.png"), fer, fer["meta"]["params"]["pad_angles_deg"])
     conv = read_convergence(os.path.join(out_dir, "fe_convergence.csv"))
-    with open(os.path.join(out_dir, "fe_meta.json"), "w") as f:
-        json.dump(fer["meta"], f, indent=1, default=float)
+    write_json(os.path.join(out_dir, "fe_meta.json"), fer["meta"], default=float)
     tp = None
     if not quick:
         log(f"[4/4] throughput ({time.perf_counter() - t0:.0f} s)")
         tp = tc.throughput(brace, torso)
-        _write_csv(os.path.join(out_dir, "throughput.csv"), tp)
+        write_csv(os.path.join(out_dir, "throughput.csv"), tp)
     wall = time.perf_counter() - t0
     write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick)
     log(f"wrote {out_dir}/ in {wall:.0f} s")
