@@ -58,6 +58,8 @@ def with_npic_gains(params: ControllerParams, k) -> ControllerParams:
 
 
 class AdmittanceState(NamedTuple):
+    """State of the admittance filter of Eq. (28), per ring (x only)."""
+
     error: jnp.ndarray  # (3,) e_v = x_d - x_v (m)
     error_rate: jnp.ndarray  # (3,) de_v/dt (m/s)
 

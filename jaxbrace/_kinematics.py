@@ -148,6 +148,8 @@ def platform_condition_numbers(brace: Brace, q):
 
 
 class FKResult(NamedTuple):
+    """Result of `forward_kinematics`: the pose found and how the Newton iteration ended."""
+
     q: jax.Array  # (18,) pose found
     status: jax.Array  # () int: FK_CONVERGED, FK_NOT_CONVERGED or FK_SINGULAR
     iterations: jax.Array  # () int

@@ -37,6 +37,8 @@ from ._types import Brace, State, Torso
 
 
 class PlantState(NamedTuple):
+    """State of the JAX plant (`JaxPlant`, `jax_plant_step`): the brace's mechanical state."""
+
     mech: State  # q (18,), qd (18,)
 
 

@@ -27,11 +27,14 @@ class RLSParams(NamedTuple):
 
 
 class RLSState(NamedTuple):
+    """State of the RLS estimator: per ring (R = 3) the estimate [M^, C^, K^] and its covariance P."""
+
     theta: jnp.ndarray  # (R, 3)
     covariance: jnp.ndarray  # (R, 3, 3)
 
 
 def rls_init(params: RLSParams) -> RLSState:
+    """RLS state before the first sample: theta(0) and P(0) = diag(covariance0) per ring."""
     cov = jnp.einsum("ri,ij->rij", params.covariance0, jnp.eye(3, dtype=params.covariance0.dtype))
     return RLSState(theta=params.theta0, covariance=cov)
 

@@ -48,6 +48,8 @@ class ChannelParams(NamedTuple):
 
 
 class SensorParams(NamedTuple):
+    """Sensor model of each of the three channels (`ChannelParams`): pose, velocity, wrench."""
+
     pose: ChannelParams
     velocity: ChannelParams
     wrench: ChannelParams
@@ -61,6 +63,8 @@ class SensorLayout(NamedTuple):
 
 
 class SensorState(NamedTuple):
+    """What the sensors remember between periods (`sensor_init` / `sense`)."""
+
     delay: tuple  # per channel (latency, 18) raw samples, oldest first (latency 0: (0, 18))
     held: Signals  # last delivered sample per channel (dropout)
     filtered: Signals  # low-pass state per channel (the last output)
@@ -75,6 +79,7 @@ def ideal_channel(filter_alpha=1.0) -> ChannelParams:
 
 
 def ideal_sensors() -> SensorParams:
+    """Every channel ideal (`ideal_channel`): the measurement is the truth."""
     return SensorParams(ideal_channel(), ideal_channel(), ideal_channel())
 
 
