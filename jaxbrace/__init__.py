@@ -140,5 +140,8 @@ from ._trajectory import cubic_trajectory as cubic_trajectory
 from ._linalg import solve as solve
 from ._linalg import solve_spd as solve_spd
 from ._devices import batch_sharding as batch_sharding
+from ._devices import broadcast_from_first as broadcast_from_first
+from ._devices import gather as gather
+from ._devices import init_distributed as init_distributed
 from ._devices import shard_batch as shard_batch
 from ._devices import use_cpu_devices as use_cpu_devices

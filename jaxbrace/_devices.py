@@ -9,12 +9,19 @@ host into several XLA CPU devices, one per core, and the patient batch across th
 
 `use_cpu_devices` must run before JAX starts its backend (before the first array is
 created); the command-line entry points call it first thing.
+
+Several processes (one per host, or several on one host) join one JAX job with
+`init_distributed` (jax.distributed: a coordinator, gloo collectives on CPU); then
+`jax.devices()` are the devices of every process, `batch_sharding` splits a batch over
+all of them, `shard_batch` builds the global array from data every process holds, and
+`gather` brings a sharded result back to every process as numpy.
 """
 
 import os
 import warnings
 
 import jax
+import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 
@@ -37,6 +44,38 @@ def use_cpu_devices(n: int | None = None) -> int:
     return len(jax.devices())
 
 
+def init_distributed(coordinator: str | None = None, num_processes: int | None = None,
+                     process_id: int | None = None, cpu_devices: int | None = None) -> tuple[int, int]:
+    """Join a multi-process JAX job; returns (process index, process count).
+
+    coordinator "host:port" (process 0's address), num_processes, process_id: all three,
+    or none. Unset arguments come from the environment: JAX_COORDINATOR_ADDRESS,
+    JAX_NUM_PROCESSES, JAX_PROCESS_ID; with none of them, inside a SLURM step (`srun`,
+    SLURM_NTASKS > 1) jax.distributed detects the job itself. Otherwise the process runs
+    alone (1 process, nothing started). cpu_devices: XLA CPU devices of this process (as
+    `use_cpu_devices`; default one per core). Must run before any JAX computation.
+    """
+    env = os.environ
+    coordinator = coordinator or env.get("JAX_COORDINATOR_ADDRESS")
+    num_processes = num_processes if num_processes is not None else env.get("JAX_NUM_PROCESSES")
+    process_id = process_id if process_id is not None else env.get("JAX_PROCESS_ID")
+    given = dict(coordinator=coordinator, num_processes=num_processes, process_id=process_id)
+    jax.config.update("jax_num_cpu_devices", int(cpu_devices or os.cpu_count() or 1))
+    if any(v is not None for v in given.values()):
+        missing = [k for k, v in given.items() if v is None]
+        if missing:
+            raise ValueError(f"init_distributed: {', '.join(missing)} missing (give coordinator, "
+                             "num_processes and process_id together)")
+        num_processes, process_id = int(num_processes), int(process_id)
+        if num_processes < 1 or not 0 <= process_id < num_processes:
+            raise ValueError(f"init_distributed: process_id must be in [0, {num_processes}), got {process_id}")
+        if num_processes > 1:
+            jax.distributed.initialize(coordinator, num_processes, process_id)
+    elif int(env.get("SLURM_NTASKS", "1")) > 1 and "SLURM_STEP_ID" in env:
+        jax.distributed.initialize()  # SLURM: coordinator, count and id from the step
+    return jax.process_index(), jax.process_count()
+
+
 def batch_sharding(batch_size: int) -> NamedSharding | None:
     """Sharding that splits a leading batch axis over all devices, or None when there is
     one device or batch_size is not a multiple of the device count."""
@@ -49,7 +88,33 @@ def batch_sharding(batch_size: int) -> NamedSharding | None:
 
 def shard_batch(tree):
     """Place a pytree whose leaves share a leading batch axis across the devices
-    (unchanged on one device)."""
+    (unchanged on one device, or when the batch does not divide by the device count).
+
+    With several processes the devices are those of every process: each process must
+    hold the same tree (e.g. drawn from the same seed) and keeps only its own rows."""
     size = jax.tree.leaves(tree)[0].shape[0]
     sharding = batch_sharding(size)
-    return tree if sharding is None else jax.device_put(tree, sharding)
+    if sharding is None:
+        return tree
+    if jax.process_count() == 1:
+        return jax.device_put(tree, sharding)
+    return jax.tree.map(lambda a: jax.make_array_from_callback(
+        np.shape(a), sharding, lambda index: np.asarray(a)[index]), tree)
+
+
+def gather(tree):
+    """A pytree of (possibly sharded over processes) arrays as numpy, on every process."""
+    if jax.process_count() == 1:
+        return jax.device_get(tree)
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.process_allgather(tree, tiled=True)
+
+
+def broadcast_from_first(tree):
+    """Process 0's value of a pytree of numpy arrays, on every process (unchanged alone)."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.broadcast_one_to_all(tree)

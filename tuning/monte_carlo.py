@@ -42,6 +42,32 @@ def sample_torsos(torso: jb.Torso, n: int, cfg: dict, seed: int | None = None) -
                           mass=batch.mass.at[:, :, 0].set(mass))
 
 
+@jax.jit
+def _draw_at(key, indices, k_mean, k_std, c_mean, c_std, m_mean, m_std):
+    def one(i):
+        ks, kc, km = jax.random.split(jax.random.fold_in(key, i), 3)
+        return (_trunc_normal(ks, k_mean, k_std, (3,)), _trunc_normal(kc, c_mean, c_std, (3,)),
+                _trunc_normal(km, m_mean, m_std, (3,)))
+    return jax.vmap(one)(indices)
+
+
+def sample_torsos_at(torso: jb.Torso, indices, cfg: dict, seed: int | None = None) -> jb.Torso:
+    """Torsos of patients `indices` (b,): patient i drawn from fold_in(key(seed), i) alone,
+    so a patient is the same in any batch, chunk or process layout (the distributions of
+    `sample_torsos`, another stream: patient i here is not patient i there)."""
+    pc = cfg["patients"]
+    key = jax.random.PRNGKey(int(pc["seed"] if seed is None else seed))
+    c0, m0 = torso.damping[:, 0], torso.mass[:, 0]
+    f = lambda x: jnp.asarray(x, jnp.float64)
+    stiff, damp, mass = _draw_at(key, jnp.asarray(indices, jnp.uint32), f(pc["stiffness_mean"]),
+                                 f(pc["stiffness_std"]), f(c0), f(pc["damping_cv"] * c0), f(m0),
+                                 f(pc["mass_cv"] * m0))
+    batch = broadcast(torso, len(indices))
+    return batch._replace(stiffness=batch.stiffness.at[:, :, 0].set(stiff),
+                          damping=batch.damping.at[:, :, 0].set(damp),
+                          mass=batch.mass.at[:, :, 0].set(mass))
+
+
 def patient_params(base: jb.SimParams, torsos: jb.Torso, ctrl: jb.ControllerParams | None = None):
     """SimParams with a leading patient axis: the same brace and controller for everyone."""
     n = torsos.stiffness.shape[0]

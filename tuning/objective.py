@@ -125,6 +125,11 @@ class BatchEvaluator:
         self._fn = jax.jit(jax.vmap(one))
         self.rollouts = 0
 
+    def evaluate_chunk(self, batch) -> tuple:
+        """(loss, terms, metrics) of a batch of exactly `self.chunk` SimParams, as device
+        arrays (sharded as the batch is): the compiled function itself."""
+        return self._fn(batch)
+
     def __call__(self, batch, progress: bool = False) -> tuple:
         """batch: SimParams with a leading axis of any size n -> (loss (n,), terms, metrics)
         as numpy arrays. progress: print one line per chunk to stderr."""

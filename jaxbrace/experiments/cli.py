@@ -24,7 +24,14 @@ COMMANDS = {
     "tune": ("gain tuning, Monte Carlo, sweeps, landscape, Pareto (a JOB of tuning/)", "OUT/tuning/",
              True, True),
     "bench": ("benchmark of the closed-loop rollout against its peers", "OUT/bench/", True, False),
+    "mc": ("Monte Carlo over patients, streamed in chunks (resumable; one process or many)",
+           "OUT/mc/CONTROLLER/", True, True),
+    "sweep": ("a grid or Sobol / Latin-hypercube design over named parameters, streamed in chunks",
+              "OUT/sweep/NAME/", True, False),
+    "scaling": ("strong and weak scaling of `jaxbrace mc` over devices and processes; one big streamed job",
+                "OUT/bench/scaling.json, OUT/bench/scaling.png", True, False),
 }
+STREAMED = ("mc", "sweep")  # the commands that join a multi-process job
 
 
 def _version() -> str:
@@ -64,6 +71,56 @@ def out_root(text: str) -> Path:
     return path
 
 
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {value}")
+    return value
+
+
+def coordinator(text: str) -> str:
+    """argparse type: HOST:PORT."""
+    host, _, port = text.rpartition(":")
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return text
+
+
+def _streamed_flags(p, name):
+    p.add_argument("--controller", default="NPIC set 1",
+                   help="PIC, 'NPIC set 1' (default), 'NPIC set 2' or 'NPIC tuned' (needs `jaxbrace tune tune`)")
+    if name == "mc":
+        p.add_argument("--patients", type=positive_int, default=None,
+                       help="number of patients (default: tuning.toml's monte_carlo.n_patients)")
+        p.add_argument("--move-s", type=positive_float, default=None, help="duration of the move (s)")
+    else:
+        p.add_argument("--name", default="sweep", help="the sweep's folder under OUT/sweep/")
+        p.add_argument("--design-file", type=Path, default=None, help="TOML: design, points, seed, "
+                       "[parameters] NAME = [lo, hi, n], slices = [[a, b]]")
+        p.add_argument("--param", action="append", default=[], metavar="NAME=LO:HI[:N]",
+                       help="a swept leaf, e.g. 'torso.stiffness[:,0]=1000:6000:5' (repeat)")
+        p.add_argument("--design", choices=("grid", "sobol", "lhs"), default=None, help="default: grid")
+        p.add_argument("--points", type=positive_int, default=None, help="sobol / lhs: number of points")
+        p.add_argument("--design-seed", type=nonnegative_int, default=None, help="sobol / lhs seed")
+        p.add_argument("--slice", action="append", default=[], metavar="A,B",
+                       help="draw the 2-D slice of parameters A x B (repeat)")
+    p.add_argument("--chunk", type=positive_int, default=None,
+                   help="rows per chunk file (default: tuning.toml's monte_carlo.chunk)")
+    p.add_argument("--steps", type=positive_int, default=None, help="horizon in steps (default: tuning.toml)")
+    p.add_argument("--resume", action="store_true", help="continue from the finished chunks")
+    p.add_argument("--coordinator", type=coordinator, default=None,
+                   help="HOST:PORT of process 0 (jax.distributed; or JAX_COORDINATOR_ADDRESS, or SLURM's)")
+    p.add_argument("--num-processes", type=positive_int, default=None, help="processes of the job")
+    p.add_argument("--process-id", type=nonnegative_int, default=None, help="this process, 0 .. N-1")
+    p.add_argument("--part", type=nonnegative_int, default=None,
+                   help="independent worker K of --parts N (chunks k %% N == K; default: SLURM_ARRAY_TASK_ID)")
+    p.add_argument("--parts", type=positive_int, default=None, help="number of independent workers")
+
+
 def config_dir(text: str) -> Path:
     path = Path(text)
     if not path.is_dir():
@@ -87,6 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--resume", action="store_true", help="tune: continue from the checkpoint")
             p.add_argument("--patients", type=positive_int, default=None,
                            help="mc: number of patients (default: tuning.toml)")
+        if name in STREAMED:
+            _streamed_flags(p, name)
         p.add_argument("--out", type=out_root, default=Path("results"),
                        help="root of the results tree (default: ./results)")
         p.add_argument("--config", type=config_dir, default=None,
@@ -108,6 +167,19 @@ def _log(message: str):
 def run(args) -> int:
     import jaxbrace as jb
 
+    if args.command in STREAMED:  # join the other processes (if any) before any JAX computation
+        try:
+            jb.init_distributed(args.coordinator, args.num_processes, args.process_id, cpu_devices=args.devices)
+        except ValueError as err:  # flags given in part
+            raise jb.ConfigError(str(err)) from None
+        from tuning.stream import run_command
+
+        return run_command(args, log=_log)
+    if args.command == "scaling":
+        from .scaling import run_scaling
+
+        run_scaling(args.out, quick=args.quick, log=_log)
+        return 0
     jb.use_cpu_devices(args.devices)  # before any JAX computation
     if args.command == "reproduce":
         from .reproduce import run_reproduce
