@@ -64,9 +64,14 @@ def _base(ctx, move_s):
     return ctx.base._replace(reference=ref)
 
 
-def _run(store, make_batch, ev, resume, part, parts, log, what, index_columns=None):
+def _evaluator(scenario, cfg, device_batch):
+    return O.BatchEvaluator(scenario, cfg, int(device_batch) * len(jax.devices()))
+
+
+def _run(store, make_batch, ev, device_batch, resume, part, parts, log, what, index_columns=None):
     bar = Progress(store.n, what, "row") if jax.process_index() == 0 else None
-    res = run_chunks(store, make_batch, lambda b: columns(*ev.evaluate_chunk(b)), resume=resume,
+    res = run_chunks(store, make_batch, lambda b: columns(*ev.evaluate_chunk(b)), device_batch=device_batch,
+                     resume=resume,
                      part=part, parts=parts, index_columns=index_columns,
                      on_chunk=(lambda k, r: bar.update(r)) if bar else None)
     if bar is not None:
@@ -91,18 +96,19 @@ def _finish(store, res, extra: dict, log) -> dict | None:
 
 
 def run_mc(ctx, out: Path, controller="NPIC set 1", n=None, chunk=None, n_steps=None, move_s=None,
-           resume=False, part=0, parts=1, log=print) -> dict | None:
+           resume=False, part=0, parts=1, device_batch=8, log=print) -> dict | None:
     """Monte Carlo over n patients for one controller, streamed into OUT/mc/<controller>/."""
     kind, ctrl = _controller(ctx, controller)
     n = int(n or ctx.cfg["monte_carlo"]["n_patients"])
     chunk = int(chunk or ctx.cfg["monte_carlo"]["chunk"])
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
     base = _base(ctx, move_s)._replace(controller=ctrl)
-    job = f"mc-stream|{controller}|{scenario}|{move_s}"
+    job = f"mc-stream|{controller}|{scenario}|{move_s}|device_batch={device_batch}"
     store = ChunkStore(Path(out) / "mc" / slug(controller), _store_fingerprint(ctx, job, n, chunk), n, chunk,
                        meta=dict(job="mc", controller=controller, seed=ctx.cfg["patients"]["seed"],
-                                 n_steps=scenario.n_steps, scenario=scenario._asdict()))
-    ev = O.BatchEvaluator(scenario, ctx.cfg, chunk)
+                                 n_steps=scenario.n_steps, device_batch=device_batch,
+                                 scenario=scenario._asdict()))
+    ev = _evaluator(scenario, ctx.cfg, device_batch)
 
     def make_batch(idx):
         torsos = monte_carlo.sample_torsos_at(base.torso, idx, ctx.cfg)
@@ -112,9 +118,10 @@ def run_mc(ctx, out: Path, controller="NPIC set 1", n=None, chunk=None, n_steps=
         t = monte_carlo.sample_torsos_at(base.torso, idx, ctx.cfg)
         return {f"torso.{k}_x": np.asarray(getattr(t, k)[:, :, 0]) for k in ("stiffness", "damping", "mass")}
 
-    res = _run(store, make_batch, ev, resume, part, parts, log, f"MC {controller}", torso_columns)
+    res = _run(store, make_batch, ev, device_batch, resume, part, parts, log, f"MC {controller}",
+               torso_columns)
     return _finish(store, res, dict(job="mc", controller=controller, seed=ctx.cfg["patients"]["seed"],
-                                    n_steps=scenario.n_steps), log)
+                                    n_steps=scenario.n_steps, device_batch=device_batch), log)
 
 
 # ---------------------------------------------------------------------------- sweeps
@@ -189,7 +196,7 @@ def load_design(path=None, params=(), design=None, points=None, seed=None, slice
     d["design"] = design or d["design"]
     d["points"] = points if points is not None else d["points"]
     d["seed"] = seed if seed is not None else d["seed"]
-    d["slices"] = [list(s) for s in d["slices"]] + [s.split(",") for s in slices]
+    d["slices"] = [list(s) for s in d["slices"]] + [_split_top(s) for s in slices]
     if d["design"] not in DESIGNS:
         raise jb.ConfigError(f"{src}: design {d['design']!r}: expected one of {DESIGNS}")
     if not d["parameters"]:
@@ -205,6 +212,19 @@ def load_design(path=None, params=(), design=None, points=None, seed=None, slice
         if len(s) != 2 or any(a not in d["parameters"] for a in s) or s[0] == s[1]:
             raise jb.ConfigError(f"{src}: slice {s!r}: expected two different parameter names of the design")
     return d
+
+
+def _split_top(text: str) -> list[str]:
+    """'A,B' split at commas outside brackets ('torso.stiffness[:,0],controller.k1')."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += (ch == "[") - (ch == "]")
+        if ch == "," and depth == 0:
+            parts.append(cur.strip())
+            cur = ""
+        else:
+            cur += ch
+    return parts + [cur.strip()]
 
 
 def design_points(d: dict) -> np.ndarray:
@@ -224,7 +244,7 @@ def design_points(d: dict) -> np.ndarray:
 
 
 def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", chunk=None, n_steps=None,
-              resume=False, part=0, parts=1, log=print) -> dict | None:
+              resume=False, part=0, parts=1, device_batch=8, log=print) -> dict | None:
     """A design over named leaves, streamed into OUT/sweep/<name>/ (columns design.*, loss,
     terms.*, metrics.*)."""
     kind, ctrl = _controller(ctx, d.get("controller") or controller)
@@ -237,10 +257,11 @@ def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", ch
     n = len(pts)
     chunk = int(chunk or ctx.cfg["monte_carlo"]["chunk"])
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
-    job = f"sweep|{controller}|{scenario}|{sorted(d.items(), key=str)}"
+    job = f"sweep|{controller}|{scenario}|{sorted(d.items(), key=str)}|device_batch={device_batch}"
     store = ChunkStore(Path(out) / "sweep" / slug(name), _store_fingerprint(ctx, job, n, chunk), n, chunk,
-                       meta=dict(job="sweep", controller=controller, design=d, names=names))
-    ev = O.BatchEvaluator(scenario, ctx.cfg, chunk)
+                       meta=dict(job="sweep", controller=controller, design=d, names=names,
+                                 device_batch=device_batch))
+    ev = _evaluator(scenario, ctx.cfg, device_batch)
 
     @jax.jit
     def points_params(values):
@@ -254,7 +275,7 @@ def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", ch
     def make_batch(idx):
         return points_params(jnp.asarray(pts[idx]))
 
-    res = _run(store, make_batch, ev, resume, part, parts, log, f"sweep {name}",
+    res = _run(store, make_batch, ev, device_batch, resume, part, parts, log, f"sweep {name}",
                index_columns=lambda idx: {f"design.{k}": pts[idx, j] for j, k in enumerate(names)})
     summary = _finish(store, res, dict(job="sweep", design=d, names=names, controller=controller), log)
     if summary is not None:
@@ -302,8 +323,10 @@ def run_command(args, log=print) -> int:
     steps = args.steps or (QUICK["steps"] if args.quick else None)
     if args.command == "mc":
         n = args.patients or (QUICK["patients"] if args.quick else None)
-        run_mc(ctx, args.out, args.controller, n, args.chunk, steps, args.move_s, args.resume, part, parts, log)
+        run_mc(ctx, args.out, args.controller, n, args.chunk, steps, args.move_s, args.resume, part, parts,
+               args.device_batch, log)
     else:
         d = load_design(args.design_file, args.param, args.design, args.points, args.design_seed, args.slice)
-        run_sweep(ctx, args.out, d, args.name, args.controller, args.chunk, steps, args.resume, part, parts, log)
+        run_sweep(ctx, args.out, d, args.name, args.controller, args.chunk, steps, args.resume, part, parts,
+                  args.device_batch, log)
     return 0

@@ -138,18 +138,21 @@ class ChunkStore:
         return {c: self.column(c) for c in (names or self.columns())}
 
 
-def run_chunks(store: ChunkStore, make_batch, compute, *, resume: bool = False, part: int = 0,
-               parts: int = 1, index_columns=None, on_chunk=None) -> dict:
+def run_chunks(store: ChunkStore, make_batch, compute, *, device_batch: int = 8, resume: bool = False,
+               part: int = 0, parts: int = 1, index_columns=None, on_chunk=None) -> dict:
     """Compute every unfinished chunk of `store` (this worker's share) and write it.
 
     make_batch(indices (b,) int) -> pytree with leading axis b, row j made from indices[j]
-    alone; compute(batch) -> dict name -> array (b, ...) (one compiled function: b is
-    always the chunk rounded up to a multiple of the global device count, the last chunk
-    padded with its last row, the padding dropped). With several processes every process
-    calls this alike; process 0 reads the folder, says which chunks are left, and writes.
-    Every chunk file also has the column `row` (the row indices) and, with
-    index_columns(indices) -> dict name -> numpy array, those columns (e.g. the design).
-    on_chunk(k, rows): called after each chunk (progress). Returns counts of this call.
+    alone; compute(batch) -> dict name -> array (b, ...), one compiled function: b is
+    always device_batch x the global device count (a chunk takes as many calls as it
+    needs, the last padded with the chunk's last row, the padding dropped). Every device
+    thus always computes device_batch rows, which makes a row's result bit for bit the same
+    on any number of devices and processes (XLA's vectorised code differs in the last bits
+    between batch sizes). With several processes every process calls this alike; process 0
+    reads the folder, says which chunks are left, and writes. Every chunk file also has
+    the column `row` (the row indices) and, with index_columns(indices) -> dict name ->
+    numpy array, those columns (e.g. the design). on_chunk(k, rows): after each chunk.
+    Returns counts and timings of this call.
     """
     import jax
 
@@ -161,25 +164,27 @@ def run_chunks(store: ChunkStore, make_batch, compute, *, resume: bool = False, 
     mask = np.asarray(jb.broadcast_from_first(mask), bool)
     todo = [k for k in range(store.n_chunks) if not mask[k] and k % parts == part]
     n_dev = len(jax.devices())
-    b = -(-store.chunk // n_dev) * n_dev
+    b = int(device_batch) * n_dev
     t_all = time.perf_counter()
     for k in todo:
         start, stop = store.rows(k)
         if first:
             store.log("started", k, writer)
         t = time.perf_counter()
-        idx = np.minimum(np.arange(start, start + b), store.n - 1)
-        out = jb.gather(compute(jb.shard_batch(make_batch(idx))))
+        outs = []
+        for s in range(start, stop, b):
+            idx = np.minimum(np.arange(s, s + b), stop - 1)
+            outs.append(jb.gather(compute(jb.shard_batch(make_batch(idx)))))
         if first:
             rows = np.arange(start, stop)
             cols = dict(row=rows, **(index_columns(rows) if index_columns else {}))
-            cols.update({c: np.asarray(v)[:stop - start] for c, v in out.items()})
+            cols.update({c: np.concatenate([np.asarray(o[c]) for o in outs])[:stop - start] for c in outs[0]})
             store.write(k, cols, time.perf_counter() - t, writer)
         if on_chunk is not None:
             on_chunk(k, stop - start)
     return dict(chunks_before=int(mask.sum()), chunks_computed=len(todo),
                 rows_computed=sum(store.rows(k)[1] - store.rows(k)[0] for k in todo),
-                seconds=time.perf_counter() - t_all, batch=b, devices=n_dev,
+                seconds=round(time.perf_counter() - t_all, 3), batch=b, devices=n_dev,
                 processes=jax.process_count())
 
 

@@ -1,0 +1,162 @@
+"""Scale-out of the streamed Monte Carlo (`jaxbrace mc`) and of the robust objective, in
+subprocesses: several XLA host devices, two processes on loopback with jax.distributed,
+and a run killed with SIGKILL and resumed. Each subprocess compiles the rollout once
+(~10-20 s on 2 cores), hence `slow`."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.slow
+ROOT = Path(__file__).resolve().parents[1]
+N, CHUNK, STEPS = 10, 3, 1000  # 4 chunks, the last of 1 row; 3 rows do not divide over 2 or 4 devices
+
+
+def _env(devices: int) -> dict:
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}")
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    return env
+
+
+def _mc_cmd(out, *flags, n=N, chunk=CHUNK, devices=1):
+    return [sys.executable, "-m", "jaxbrace", "mc", "--out", str(out), "--patients", str(n), "--chunk",
+            str(chunk), "--steps", str(STEPS), "--devices", str(devices), *flags]
+
+
+def _mc(out, *flags, devices=1, **kw):
+    r = subprocess.run(_mc_cmd(out, *flags, devices=devices, **kw), cwd=ROOT, env=_env(devices),
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return r
+
+
+def _table(out) -> dict:
+    sys.path.insert(0, str(ROOT))
+    from jaxbrace.experiments.streaming import ChunkStore
+
+    folder = Path(out) / "mc" / "npic_set_1"
+    m = json.loads((folder / "manifest.json").read_text())
+    return ChunkStore(folder, m["fingerprint"], m["n"], m["chunk"]).table()
+
+
+def _assert_same_rows(a: dict, b: dict, rows=None):
+    assert set(a) == set(b)
+    for c in a:
+        x, y = a[c], b[c]
+        if rows is not None:
+            x, y = x[rows], y[rows]
+        np.testing.assert_array_equal(x, y, err_msg=c)
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """One process, one device: the run every other layout must reproduce row for row."""
+    out = tmp_path_factory.mktemp("ref")
+    _mc(out)
+    return _table(out)
+
+
+def test_four_host_devices_give_the_same_patients_as_one(reference, tmp_path):
+    _mc(tmp_path, devices=4)  # 3-row chunks padded to 4 (one row per device)
+    got = _table(tmp_path)
+    assert len(got["row"]) == N and np.array_equal(got["row"], np.arange(N))
+    _assert_same_rows(got, reference)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_on_loopback_equal_one_process(reference, tmp_path):
+    port = _free_port()
+    procs = [subprocess.Popen(_mc_cmd(tmp_path, "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                                      "--process-id", str(i), devices=1),
+                              cwd=ROOT, env=_env(1), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outs)
+    assert "2 device(s) in 2 process(es)" in outs[0]
+    events = [json.loads(s) for s in (tmp_path / "mc" / "npic_set_1" / "events.jsonl").read_text().splitlines()]
+    assert {e["writer"] for e in events} == {"p0"}  # written once, by process 0
+    _assert_same_rows(_table(tmp_path), reference)
+
+
+def test_sigkill_mid_run_then_resume_loses_and_repeats_no_chunk(tmp_path):
+    n, chunk = 40, 2  # 20 chunks
+    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    events = killed / "mc" / "npic_set_1" / "events.jsonl"
+    p = subprocess.Popen(_mc_cmd(killed, n=n, chunk=chunk), cwd=ROOT, env=_env(1),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and p.poll() is None:
+            if events.exists() and events.read_text().count('"written"') >= 4:
+                break
+            time.sleep(0.02)
+        p.send_signal(signal.SIGKILL)
+    finally:
+        p.wait()
+    assert p.returncode == -signal.SIGKILL
+    before = [json.loads(s) for s in events.read_text().splitlines()]
+    n_before = sum(e["event"] == "written" for e in before)
+    assert 4 <= n_before < n // chunk, "the run was not killed mid-way"
+    _mc(killed, "--resume", n=n, chunk=chunk)
+    log = [json.loads(s) for s in events.read_text().splitlines()]
+    written = [e["chunk"] for e in log if e["event"] == "written"]
+    assert sorted(written) == list(range(n // chunk))  # every chunk written exactly once
+    started_after = [e["chunk"] for e in log[len(before):] if e["event"] == "started"]
+    done_before = {e["chunk"] for e in before if e["event"] == "written"}
+    assert not done_before & set(started_after)  # no finished chunk computed again
+    _mc(whole, n=n, chunk=chunk)
+    _assert_same_rows(_table(killed), _table(whole))
+    summary = json.loads((killed / "mc" / "npic_set_1" / "summary.json").read_text())
+    assert summary["statistics"]["n"] == n
+
+
+ROBUST = r"""
+import sys, json
+import numpy as np
+import jaxbrace as jb
+jb.use_cpu_devices(int(sys.argv[1]))
+import jax
+from tuning import config as C, jobs as J, monte_carlo, objective as O
+cfg = C.load(jb.config_paths(None)["tuning"])
+ctx = J.Context(cfg, sys.argv[2], {}, None)
+sc = ctx.scenario("npic")._replace(n_steps=300)
+torsos = monte_carlo.sample_torsos(ctx.base.torso, 8, cfg)
+f = O.make_objective(ctx.base, sc, ctx.spec, cfg, torsos=torsos)
+vg = O.value_and_grad(f, "rev")
+u = np.asarray(O.P.to_unit(ctx.spec, O.P.get(ctx.spec, ctx.base.controller)))
+out = {}
+for risk in ("mean", "cvar"):
+    (loss, aux), g = vg(u, O.risk_weights(8, risk, 0.9))
+    out[risk] = dict(loss=float(loss), grad=np.asarray(g).tolist(),
+                     per=np.asarray(aux["loss_per_patient"]).tolist())
+out["sharding"] = str(jb.shard_batch(torsos).stiffness.sharding)
+print("RESULT", json.dumps(out))
+"""
+
+
+def test_robust_objective_over_four_devices_equals_one_device(tmp_path):
+    res = {}
+    for d in (1, 4):
+        r = subprocess.run([sys.executable, "-c", ROBUST, str(d), str(tmp_path)], cwd=ROOT, env=_env(d),
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        res[d] = json.loads(r.stdout.split("RESULT", 1)[1])
+    assert "NamedSharding" in res[4]["sharding"] and "batch" in res[4]["sharding"]
+    for risk in ("mean", "cvar"):
+        a, b = res[1][risk], res[4][risk]
+        np.testing.assert_allclose(b["loss"], a["loss"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b["grad"], a["grad"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b["per"], a["per"], rtol=0, atol=1e-10)

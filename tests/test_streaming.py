@@ -1,0 +1,103 @@
+"""The chunk store and runner of streamed jobs (jaxbrace/experiments/streaming.py), on a
+cheap function instead of the rollout (the rollout runs in tests/test_scaleout.py), and
+the patient draw by index."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from jaxbrace.experiments.files import CheckpointMismatch, JobError
+from jaxbrace.experiments.streaming import ChunkStore, column_statistics, run_chunks, summarise
+
+
+def _make(idx):  # a row from its index alone
+    i = jnp.asarray(idx, jnp.float64)
+    return dict(x=i, y=jnp.stack([i, -i, 2 * i], -1))
+
+
+@jax.jit
+def _compute(b):
+    v = jnp.sin(b["x"]) * 100.0
+    return {"v": v, "w": b["y"] ** 2, "metrics.status": jnp.where(b["x"] % 7 == 6, jb.STATUS_DIVERGED, 0)}
+
+
+def _store(tmp_path, fp="fp", n=11, chunk=3):
+    return ChunkStore(tmp_path / "job", fp, n, chunk)
+
+
+def test_uneven_chunks_over_two_devices_write_every_row_once(tmp_path):
+    assert len(jax.devices()) == 2  # conftest: 3-row chunks padded to 2 x 2
+    s = _store(tmp_path)
+    res = run_chunks(s, _make, _compute, device_batch=2)
+    assert res["chunks_computed"] == 4 and res["rows_computed"] == 11 and res["batch"] == 4
+    t = s.table()
+    np.testing.assert_array_equal(t["row"], np.arange(11))
+    np.testing.assert_array_equal(t["v"], np.sin(np.arange(11.0)) * 100.0)
+    assert t["w"].shape == (11, 3)
+    assert [e["chunk"] for e in s.events() if e["event"] == "written"] == [0, 1, 2, 3]
+
+
+def test_resume_skips_finished_chunks_and_a_rerun_needs_resume(tmp_path):
+    s = _store(tmp_path)
+    s.open(resume=False)
+    for k in (0, 2):  # as if a killed run had finished chunks 0 and 2
+        a, b = s.rows(k)
+        s.write(k, dict(row=np.arange(a, b), **{c: np.asarray(v)[: b - a]
+                                                 for c, v in _compute(_make(np.arange(a, b))).items()}), 0.0)
+    (tmp_path / "job" / ".chunk_000001.npz.x.tmp").write_bytes(b"half a file")  # a write cut short
+    with pytest.raises(JobError, match="--resume"):
+        run_chunks(s, _make, _compute)
+    res = run_chunks(s, _make, _compute, resume=True)
+    assert res["chunks_before"] == 2 and res["chunks_computed"] == 2
+    assert sorted(e["chunk"] for e in s.events() if e["event"] == "written") == [0, 1, 2, 3]
+    np.testing.assert_array_equal(s.column("row"), np.arange(11))
+
+
+def test_a_folder_of_another_job_is_refused(tmp_path):
+    run_chunks(_store(tmp_path, "fp"), _make, _compute)
+    with pytest.raises(CheckpointMismatch, match="another job"):
+        run_chunks(_store(tmp_path, "other"), _make, _compute, resume=True)
+
+
+def test_independent_workers_share_the_chunks(tmp_path):
+    s = _store(tmp_path)
+    for part in (1, 0):
+        run_chunks(s, _make, _compute, part=part, parts=2, resume=True)
+    writers = {e["chunk"]: e["writer"] for e in s.events() if e["event"] == "written"}
+    assert writers == {0: "part0", 1: "part1", 2: "part0", 3: "part1"}
+
+
+def test_streamed_statistics_equal_those_of_the_whole_table(tmp_path):
+    s = _store(tmp_path, n=50, chunk=7)
+    run_chunks(s, _make, _compute)
+    st = summarise(s, alpha=0.9)
+    t = s.table()
+    ok = t["metrics.status"] != jb.STATUS_DIVERGED
+    assert st["status_counts"]["diverged"] == int((~ok).sum()) == 7
+    v = t["v"][ok]
+    got = st["columns"]["v"]
+    np.testing.assert_allclose(got["mean"], v.mean(), rtol=1e-14)
+    np.testing.assert_allclose(got["p95"], np.percentile(v, 95), rtol=1e-14)
+    k = round(0.1 * v.size)
+    np.testing.assert_allclose(got["cvar90"], np.sort(v)[-k:].mean(), rtol=1e-14)
+    assert np.shape(st["columns"]["w"]["p50"]) == (3,)
+    assert column_statistics(v, np.zeros(v.size, bool)) == dict(n=0)
+
+
+def test_a_patient_is_drawn_the_same_in_any_batch():
+    from tuning import config as C
+    from tuning.monte_carlo import sample_torsos_at
+
+    cfg = C.load(jb.config_paths(None)["tuning"])
+    torso = jb.load_torso()
+    whole = sample_torsos_at(torso, np.arange(6), cfg)
+    picked = [5, 3, 5, 0, 4, 1]  # same batch size: one compile
+    some = sample_torsos_at(torso, np.array(picked), cfg)
+    for leaf in ("stiffness", "damping", "mass"):
+        a, b = np.asarray(getattr(whole, leaf)), np.asarray(getattr(some, leaf))
+        np.testing.assert_array_equal(b, a[picked])
+    assert np.all(np.asarray(whole.stiffness)[:, :, 0] > 0)
+    other = sample_torsos_at(torso, np.arange(6), cfg, seed=5)
+    assert not np.allclose(np.asarray(other.stiffness), np.asarray(whole.stiffness))
