@@ -101,3 +101,40 @@ def test_a_patient_is_drawn_the_same_in_any_batch():
     assert np.all(np.asarray(whole.stiffness)[:, :, 0] > 0)
     other = sample_torsos_at(torso, np.arange(6), cfg, seed=5)
     assert not np.allclose(np.asarray(other.stiffness), np.asarray(whole.stiffness))
+
+
+def test_a_sweep_design_from_toml_and_command_line(tmp_path):
+    from tuning.stream import design_points, load_design
+
+    f = tmp_path / "design.toml"
+    f.write_text('design = "grid"\nslices = [["torso.stiffness[:,0]", "controller.k1"]]\n'
+                 '[parameters]\n"torso.stiffness[:,0]" = [1000.0, 3000.0, 3]\n"controller.k1" = [-1.0, 1.0, 2]\n')
+    d = load_design(f, params=["reference.move_duration=1:2:2"])
+    pts = design_points(d)
+    assert pts.shape == (12, 3) and list(pts[:3, 0]) == [1000.0] * 3  # first parameter slowest
+    assert list(pts[:4, 2]) == [1.0, 2.0, 1.0, 2.0]
+    s1 = design_points(load_design(params=["controller.k1=0:1", "controller.k2=0:1"], design="sobol", points=16))
+    s2 = design_points(load_design(params=["controller.k1=0:1", "controller.k2=0:1"], design="sobol", points=16))
+    assert s1.shape == (16, 2) and np.array_equal(s1, s2) and (s1 >= 0).all() and (s1 <= 1).all()
+    with pytest.raises(jb.ConfigError, match="needs points"):
+        load_design(params=["controller.k1=0:1"], design="lhs")
+    with pytest.raises(jb.ConfigError, match="NAME=LO:HI"):
+        load_design(params=["controller.k1=0"])
+    with pytest.raises(jb.ConfigError, match="slice"):
+        load_design(params=["controller.k1=0:1:2"], slices=["controller.k1,controller.k9"])
+
+
+def test_a_named_leaf_sets_only_the_entries_of_its_index():
+    from typing import NamedTuple
+
+    from tuning.stream import _leaf_setter
+
+    class Params(NamedTuple):  # a SimParams-like tree (SimParams itself takes ~5 s to load)
+        torso: jb.Torso
+
+    params = Params(jb.load_torso())
+    p = _leaf_setter("torso.stiffness[:,0]", "test")(params, 1234.0)
+    k0, k1 = np.asarray(params.torso.stiffness), np.asarray(p.torso.stiffness)
+    assert np.all(k1[:, 0] == 1234.0) and np.array_equal(k1[:, 1:], k0[:, 1:])
+    with pytest.raises(jb.ConfigError, match="not a field"):
+        _leaf_setter("torso.stifness", "test").check(params)

@@ -136,7 +136,7 @@ def parse_param(text: str) -> tuple[str, list]:
         vals = []
     if len(vals) not in (2, 3) or (len(vals) == 3 and (vals[2] < 1 or vals[2] != int(vals[2]))):
         raise jb.ConfigError(f"--param {text!r}: expected NAME=LO:HI or NAME=LO:HI:N (N whole, >= 1)")
-    return name.strip(), vals[:2] + [int(vals[2])] * (len(vals) == 3)
+    return name.strip(), vals[:2] + ([int(vals[2])] if len(vals) == 3 else [])
 
 
 def _leaf_setter(name: str, source: str):
@@ -202,7 +202,7 @@ def load_design(path=None, params=(), design=None, points=None, seed=None, slice
     if not d["parameters"]:
         raise jb.ConfigError(f"{src}: no parameters (give [parameters] or --param NAME=LO:HI:N)")
     for name, v in d["parameters"].items():
-        if not isinstance(v, list) or len(v) not in (2, 3) or not float(v[0]) < float(v[1]) and len(v) == 2:
+        if not isinstance(v, list) or len(v) not in (2, 3) or not float(v[0]) < float(v[1]):
             raise jb.ConfigError(f"{src}: parameters.{name}: expected [lo, hi] or [lo, hi, n], got {v!r}")
         if d["design"] == "grid" and len(v) != 3:
             raise jb.ConfigError(f"{src}: parameters.{name}: a grid needs [lo, hi, n]")

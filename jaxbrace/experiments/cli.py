@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
                            help="mc: number of patients (default: tuning.toml)")
         if name in STREAMED:
             _streamed_flags(p, name)
+        if name == "scaling":
+            p.add_argument("--patients", type=positive_int, default=None,
+                           help="patients of the big streamed job (default 100,000; --quick 400)")
         p.add_argument("--out", type=out_root, default=Path("results"),
                        help="root of the results tree (default: ./results)")
         p.add_argument("--config", type=config_dir, default=None,
@@ -180,7 +183,7 @@ def run(args) -> int:
     if args.command == "scaling":
         from .scaling import run_scaling
 
-        run_scaling(args.out, quick=args.quick, log=_log)
+        run_scaling(args.out, quick=args.quick, big_patients=args.patients, log=_log)
         return 0
     jb.use_cpu_devices(args.devices)  # before any JAX computation
     if args.command == "reproduce":
