@@ -143,5 +143,6 @@ from ._devices import batch_sharding as batch_sharding
 from ._devices import broadcast_from_first as broadcast_from_first
 from ._devices import gather as gather
 from ._devices import init_distributed as init_distributed
+from ._devices import replicated as replicated
 from ._devices import shard_batch as shard_batch
 from ._devices import use_cpu_devices as use_cpu_devices

@@ -86,6 +86,12 @@ def batch_sharding(batch_size: int) -> NamedSharding | None:
     return NamedSharding(mesh, PartitionSpec("batch"))
 
 
+def replicated() -> NamedSharding:
+    """The sharding that keeps a whole copy on every device (of every process)."""
+    mesh = jax.make_mesh((len(jax.devices()),), ("batch",), axis_types=(jax.sharding.AxisType.Auto,))
+    return NamedSharding(mesh, PartitionSpec())
+
+
 def shard_batch(tree):
     """Place a pytree whose leaves share a leading batch axis across the devices
     (unchanged on one device, or when the batch does not divide by the device count).

@@ -127,11 +127,12 @@ ROBUST = r"""
 import sys, json
 import numpy as np
 import jaxbrace as jb
-jb.use_cpu_devices(int(sys.argv[1]))
+devices, nproc, pid, port = map(int, sys.argv[1:5])
+jb.init_distributed(*((f"127.0.0.1:{port}", nproc, pid) if nproc > 1 else ()), cpu_devices=devices)
 import jax
 from tuning import config as C, jobs as J, monte_carlo, objective as O
 cfg = C.load(jb.config_paths(None)["tuning"])
-ctx = J.Context(cfg, sys.argv[2], {}, None)
+ctx = J.Context(cfg, sys.argv[5], {}, None)
 sc = ctx.scenario("npic")._replace(n_steps=300)
 torsos = monte_carlo.sample_torsos(ctx.base.torso, 8, cfg)
 f = O.make_objective(ctx.base, sc, ctx.spec, cfg, torsos=torsos)
@@ -147,16 +148,53 @@ print("RESULT", json.dumps(out))
 """
 
 
-def test_robust_objective_over_four_devices_equals_one_device(tmp_path):
-    res = {}
-    for d in (1, 4):
-        r = subprocess.run([sys.executable, "-c", ROBUST, str(d), str(tmp_path)], cwd=ROOT, env=_env(d),
-                           capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, r.stderr[-3000:]
-        res[d] = json.loads(r.stdout.split("RESULT", 1)[1])
-    assert "NamedSharding" in res[4]["sharding"] and "batch" in res[4]["sharding"]
+def _robust(tmp_path, devices, processes=1):
+    port = _free_port()
+    procs = [subprocess.Popen([sys.executable, "-c", ROBUST, str(devices), str(processes), str(i), str(port),
+                               str(tmp_path)], cwd=ROOT, env=_env(devices), stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(processes)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0] * processes, "\n".join(e[-3000:] for _, e in outs)
+    return [json.loads(o.split("RESULT", 1)[1]) for o, _ in outs]
+
+
+@pytest.fixture(scope="module")
+def robust_one_device(tmp_path_factory):
+    return _robust(tmp_path_factory.mktemp("robust"), 1)[0]
+
+
+def _assert_same_objective(a, b):
     for risk in ("mean", "cvar"):
-        a, b = res[1][risk], res[4][risk]
-        np.testing.assert_allclose(b["loss"], a["loss"], rtol=0, atol=1e-10)
-        np.testing.assert_allclose(b["grad"], a["grad"], rtol=0, atol=1e-10)
-        np.testing.assert_allclose(b["per"], a["per"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b[risk]["loss"], a[risk]["loss"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b[risk]["grad"], a[risk]["grad"], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(b[risk]["per"], a[risk]["per"], rtol=0, atol=1e-10)
+
+
+def test_robust_objective_over_four_devices_equals_one_device(robust_one_device, tmp_path):
+    four = _robust(tmp_path, 4)[0]
+    assert "NamedSharding" in four["sharding"] and "batch" in four["sharding"]
+    _assert_same_objective(robust_one_device, four)
+
+
+def test_robust_objective_over_two_processes_equals_one_device(robust_one_device, tmp_path):
+    for res in _robust(tmp_path, 1, processes=2):  # every process gets the whole loss and gradient
+        _assert_same_objective(robust_one_device, res)
+
+
+def test_a_sobol_sweep_streams_into_chunks_with_its_slice_figure(tmp_path):
+    cmd = [sys.executable, "-m", "jaxbrace", "sweep", "--out", str(tmp_path), "--name", "s", "--devices", "2",
+           "--steps", "300", "--chunk", "4", "--design", "sobol", "--points", "6",
+           "--param", "torso.stiffness[:,0]=1000:6000", "--param", "controller.k1=-0.5:0.5",
+           "--slice", "torso.stiffness[:,0],controller.k1"]
+    r = subprocess.run(cmd, cwd=ROOT, env=_env(2), capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    folder = tmp_path / "sweep" / "s"
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["n"] == 6 and summary["n_chunks"] == 2
+    assert (folder / summary["figures"][0]).stat().st_size > 1000
+    sys.path.insert(0, str(ROOT))
+    from jaxbrace.experiments.streaming import ChunkStore
+
+    t = ChunkStore(folder, summary["fingerprint"], 6, 4).table()
+    assert np.all((t["design.torso.stiffness[:,0]"] >= 1000) & (t["design.torso.stiffness[:,0]"] <= 6000))
+    assert t["metrics.position_mpe"].shape == (6, 3)

@@ -37,8 +37,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
     """
     weights = cfg["loss"]
     p_max = cfg["limits"]["pressure_kpa"]
-    if torsos is not None:  # patients split over the XLA devices (one per core), u replicated
-        torsos = jb.shard_batch(torsos)
+    if torsos is not None:  # patients split over the XLA devices (of every process), u replicated;
+        torsos = jb.shard_batch(torsos)  # XLA reduces the loss and its gradient across them
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
@@ -58,6 +58,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
             loss = jnp.mean(per)
         aux = {k: jnp.mean(v) for k, v in terms.items()}
         aux["n_diverged"] = jnp.sum(terms["diverged"])
+        if jax.process_count() > 1:  # every process gets the whole vector (the tuner reads it)
+            per = jax.lax.with_sharding_constraint(per, jb.replicated())
         aux["loss_per_patient"] = per
         return loss, aux
 

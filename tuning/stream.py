@@ -317,7 +317,6 @@ def run_command(args, log=print) -> int:
         cfg = C.with_overrides(cfg, patients=dict(seed=int(args.seed)))
     tuning_out = Path(args.out) / "tuning"
     summary = _read_summary(tuning_out / "summary.json") if jax.process_index() == 0 else {}
-    summary = summary if (tuning_out / "summary.json").exists() else {}
     ctx = J.Context(cfg, tuning_out, summary, args.config)
     part, parts = _part(args)
     steps = args.steps or (QUICK["steps"] if args.quick else None)

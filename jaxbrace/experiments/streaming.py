@@ -158,10 +158,18 @@ def run_chunks(store: ChunkStore, make_batch, compute, *, device_batch: int = 8,
 
     first = jax.process_index() == 0
     writer = f"p{jax.process_index()}" if parts == 1 else f"part{part}"
-    done = store.open(resume, write=first) if first else []
-    mask = np.zeros(store.n_chunks, bool)
-    mask[done] = True
-    mask = np.asarray(jb.broadcast_from_first(mask), bool)
+    mask, error = np.zeros(store.n_chunks, bool), None
+    if first:
+        try:
+            mask[store.open(resume)] = True
+        except JobError as err:  # the other processes must stop too, not wait for chunks
+            error = err
+    mask, failed = jb.broadcast_from_first((mask, np.array(error is not None)))
+    if error is not None:
+        raise error
+    if bool(failed):
+        raise JobError("process 0 could not open the chunk folder (its message says why)")
+    mask = np.asarray(mask, bool)
     todo = [k for k in range(store.n_chunks) if not mask[k] and k % parts == part]
     n_dev = len(jax.devices())
     b = int(device_batch) * n_dev
