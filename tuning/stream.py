@@ -44,8 +44,10 @@ def columns(loss, terms, metrics) -> dict:
     return out
 
 
-def _store_fingerprint(ctx, job: str, n: int, chunk: int) -> str:
-    return hashlib.sha256(f"{J.fingerprint(ctx.cfg, ctx.base, job)}|n={n}|chunk={chunk}".encode()).hexdigest()
+def _store_fingerprint(ctx, base, job: str, n: int, chunk: int) -> str:
+    """Config (seeds included), every leaf of the parameters used (gains, move), the job,
+    the code, the size and the chunking."""
+    return hashlib.sha256(f"{J.fingerprint(ctx.cfg, base, job)}|n={n}|chunk={chunk}".encode()).hexdigest()
 
 
 def _controller(ctx, name: str):
@@ -71,8 +73,7 @@ def _evaluator(scenario, cfg, device_batch):
 def _run(store, make_batch, ev, device_batch, resume, part, parts, log, what, index_columns=None):
     bar = Progress(store.n, what, "row") if jax.process_index() == 0 else None
     res = run_chunks(store, make_batch, lambda b: columns(*ev.evaluate_chunk(b)), device_batch=device_batch,
-                     resume=resume,
-                     part=part, parts=parts, index_columns=index_columns,
+                     resume=resume, part=part, parts=parts, index_columns=index_columns,
                      on_chunk=(lambda k, r: bar.update(r)) if bar else None)
     if bar is not None:
         bar.close()
@@ -104,8 +105,8 @@ def run_mc(ctx, out: Path, controller="NPIC set 1", n=None, chunk=None, n_steps=
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
     base = _base(ctx, move_s)._replace(controller=ctrl)
     job = f"mc-stream|{controller}|{scenario}|{move_s}|device_batch={device_batch}"
-    store = ChunkStore(Path(out) / "mc" / slug(controller), _store_fingerprint(ctx, job, n, chunk), n, chunk,
-                       meta=dict(job="mc", controller=controller, seed=ctx.cfg["patients"]["seed"],
+    store = ChunkStore(Path(out) / "mc" / slug(controller), _store_fingerprint(ctx, base, job, n, chunk), n,
+                       chunk, meta=dict(job="mc", controller=controller, seed=ctx.cfg["patients"]["seed"],
                                  n_steps=scenario.n_steps, device_batch=device_batch,
                                  scenario=scenario._asdict()))
     ev = _evaluator(scenario, ctx.cfg, device_batch)
@@ -114,9 +115,9 @@ def run_mc(ctx, out: Path, controller="NPIC set 1", n=None, chunk=None, n_steps=
         torsos = monte_carlo.sample_torsos_at(base.torso, idx, ctx.cfg)
         return monte_carlo.patient_params(base, torsos)
 
-    def torso_columns(idx):  # the sampled x parameters beside the outputs
-        t = monte_carlo.sample_torsos_at(base.torso, idx, ctx.cfg)
-        return {f"torso.{k}_x": np.asarray(getattr(t, k)[:, :, 0]) for k in ("stiffness", "damping", "mass")}
+    def torso_columns(idx):  # the sampled x parameters beside the outputs (padded: one compile)
+        t = monte_carlo.sample_torsos_at(base.torso, np.resize(idx, chunk), ctx.cfg)
+        return {f"torso.{k}_x": np.asarray(getattr(t, k)[:len(idx), :, 0]) for k in ("stiffness", "damping", "mass")}
 
     res = _run(store, make_batch, ev, device_batch, resume, part, parts, log, f"MC {controller}",
                torso_columns)
@@ -258,8 +259,8 @@ def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", ch
     chunk = int(chunk or ctx.cfg["monte_carlo"]["chunk"])
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
     job = f"sweep|{controller}|{scenario}|{sorted(d.items(), key=str)}|device_batch={device_batch}"
-    store = ChunkStore(Path(out) / "sweep" / slug(name), _store_fingerprint(ctx, job, n, chunk), n, chunk,
-                       meta=dict(job="sweep", controller=controller, design=d, names=names,
+    store = ChunkStore(Path(out) / "sweep" / slug(name), _store_fingerprint(ctx, base, job, n, chunk), n,
+                       chunk, meta=dict(job="sweep", controller=controller, design=d, names=names,
                                  device_batch=device_batch))
     ev = _evaluator(scenario, ctx.cfg, device_batch)
 
