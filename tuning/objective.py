@@ -45,11 +45,11 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         terms, _ = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat)
         return losses.total(terms, weights), terms
 
-    def f(u, patient_weights=None):
-        if torsos is None:
+    def f(u, patient_weights=None, batch=torsos):
+        if batch is None:
             loss, terms = per_patient(base.torso, u)
             return loss, dict(terms, n_diverged=terms["diverged"], loss_per_patient=loss[None])
-        per, terms = jax.vmap(per_patient, in_axes=(0, None))(torsos, u)
+        per, terms = jax.vmap(per_patient, in_axes=(0, None))(batch, u)
         if patient_weights is not None:  # weights on the sorted losses (mean, CVaR, ...)
             loss = jnp.sum(jnp.sort(per) * patient_weights)
         elif risk == "cvar":
@@ -63,7 +63,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         aux["loss_per_patient"] = per
         return loss, aux
 
-    return f
+    f.batch = torsos  # `value_and_grad` passes it as an argument: across processes a global
+    return f          # array cannot be a closed-over constant
 
 
 def risk_weights(n: int, risk: str, alpha: float = 0.9) -> jnp.ndarray:
@@ -78,10 +79,14 @@ def risk_weights(n: int, risk: str, alpha: float = 0.9) -> jnp.ndarray:
 
 def value_and_grad(f, mode: str = "rev"):
     """jit-ed u -> ((loss, aux), grad) by reverse (jax.value_and_grad) or forward mode
-    (jax.jacfwd, one tangent per parameter)."""
+    (jax.jacfwd, one tangent per parameter). A patient batch of `make_objective` (f.batch)
+    goes in as an argument of the compiled function, not as a constant."""
+    batch = getattr(f, "batch", None)
+    if mode not in ("rev", "fwd"):
+        raise ValueError(f"grad_mode {mode!r}: expected 'rev' or 'fwd'")
     if mode == "rev":
-        return jax.jit(jax.value_and_grad(f, has_aux=True))
-    if mode == "fwd":
+        vg = jax.value_and_grad(f, has_aux=True)
+    else:
         def with_value(v, *args):
             loss, aux = f(v, *args)
             return loss, (loss, aux)
@@ -89,8 +94,10 @@ def value_and_grad(f, mode: str = "rev"):
         def vg(u, *args):
             g, (loss, aux) = jax.jacfwd(with_value, has_aux=True)(u, *args)
             return (loss, aux), g
+    if batch is None:
         return jax.jit(vg)
-    raise ValueError(f"grad_mode {mode!r}: expected 'rev' or 'fwd'")
+    with_batch = jax.jit(lambda u, w, b: vg(u, w, b))
+    return lambda u, patient_weights=None: with_batch(u, patient_weights, batch)
 
 
 def stack(items):
