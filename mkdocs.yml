@@ -73,6 +73,9 @@ nav:
       - closed-loop: commands/closed-loop.md
       - tune: commands/tune.md
       - bench: commands/bench.md
+      - mc: commands/mc.md
+      - sweep: commands/sweep.md
+      - scaling: commands/scaling.md
   - API reference:
       - Overview: api/index.md
       - Configs and types: api/configs.md
@@ -83,6 +86,7 @@ nav:
       - Devices and linear algebra: api/devices.md
       - The MuJoCo twin: api/twin.md
       - tuning: api/tuning.md
+  - Launch on many devices and hosts: launch.md
   - Findings: findings.md
   - Contributing: contributing.md
   - Layout: layout.md
