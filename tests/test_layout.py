@@ -84,3 +84,18 @@ def test_out_pointing_at_a_file_is_a_usage_error(tmp_path, capsys):
     with pytest.raises(SystemExit) as exit_:
         build_parser().parse_args(["reproduce", "--out", str(target)])
     assert exit_.value.code == 2 and "is a file" in capsys.readouterr().err
+
+
+def test_result_files_get_the_permissions_open_would_give(tmp_path):
+    """Atomic writes go through a temp file (mkstemp makes it 0600); the result must not
+    stay readable by its owner only."""
+    import os
+    import stat
+
+    from jaxbrace.experiments.files import write_json
+
+    mask = os.umask(0)
+    os.umask(mask)
+    path = tmp_path / "summary.json"
+    write_json(path, {"a": 1})
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
