@@ -86,6 +86,21 @@ from ._types import STATUS_DIVERGED as STATUS_DIVERGED
 from ._types import STATUS_LIMIT as STATUS_LIMIT
 from ._types import STATUS_NAMES as STATUS_NAMES
 from ._types import STATUS_OK as STATUS_OK
+from ._types import FLAG_DIVERGED as FLAG_DIVERGED
+from ._types import FLAG_ESTIMATOR_PINNED as FLAG_ESTIMATOR_PINNED
+from ._types import FLAG_ESTIMATOR_UNPHYSICAL as FLAG_ESTIMATOR_UNPHYSICAL
+from ._types import FLAG_FORCE_LIMIT as FLAG_FORCE_LIMIT
+from ._types import FLAG_NAMES as FLAG_NAMES
+from ._types import FLAG_NONFINITE_METRIC as FLAG_NONFINITE_METRIC
+from ._types import FLAG_PRESSURE_LIMIT as FLAG_PRESSURE_LIMIT
+from ._types import FLAG_SAFETY_STOP as FLAG_SAFETY_STOP
+from ._types import FLAG_SATURATED as FLAG_SATURATED
+from ._types import FLAG_SENSOR_FAULT as FLAG_SENSOR_FAULT
+from ._types import FLAG_STROKE_LIMIT as FLAG_STROKE_LIMIT
+from ._types import FLAG_TRACKING_FAULT as FLAG_TRACKING_FAULT
+from ._types import INVALID_FLAGS as INVALID_FLAGS
+from ._types import flag_names as flag_names
+from ._metrics import is_valid as is_valid
 from ._trajectory import PAPER_DISPLACEMENT as PAPER_DISPLACEMENT
 from ._trajectory import Reference as Reference
 from ._trajectory import make_reference as make_reference
@@ -108,6 +123,19 @@ from ._simulate import perfect_model as perfect_model
 from ._simulate import run_closed_loop as run_closed_loop
 from ._simulate import loop_init as loop_init
 from ._simulate import loop_step as loop_step
+
+# Safety monitor and injected faults
+from ._safety import DEFAULT_MAX_PRESSURE_KPA as DEFAULT_MAX_PRESSURE_KPA
+from ._safety import SafetyParams as SafetyParams
+from ._safety import SafetyState as SafetyState
+from ._safety import default_safety as default_safety
+from ._safety import safety_init as safety_init
+from ._safety import safety_update as safety_update
+from ._faults import Faults as Faults
+from ._faults import FaultState as FaultState
+from ._faults import no_faults as no_faults
+from ._simulate import GuardState as GuardState
+from ._simulate import guard_init as guard_init
 
 # The measurement boundary: sensors and plants
 from ._sensors import ChannelParams as ChannelParams

@@ -43,12 +43,27 @@ from ._control import (
     controller_init,
     controller_step,
 )
+from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
 from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import SensorLayout, SensorParams, SensorState, Signals, sense, sensor_init, sensor_key
+from ._safety import CONTACT_AREA_M2, DEFAULT_MAX_PRESSURE_KPA, SafetyParams, SafetyState, safety_init, safety_update
 from ._trajectory import Reference, check_reference
-from ._types import STATUS_DIVERGED, STATUS_LIMIT, STATUS_OK, Brace, State, Torso, Trajectory
+from ._types import (
+    FLAG_DIVERGED,
+    FLAG_ESTIMATOR_PINNED,
+    FLAG_FORCE_LIMIT,
+    FLAG_PRESSURE_LIMIT,
+    FLAG_STROKE_LIMIT,
+    STATUS_DIVERGED,
+    STATUS_LIMIT,
+    STATUS_OK,
+    Brace,
+    State,
+    Torso,
+    Trajectory,
+)
 
 
 # A state beyond these is called diverged (the brace's workspace is a few cm and rad).
@@ -66,6 +81,8 @@ class SimParams(NamedTuple):
     seed: jnp.ndarray  # () uint32, seed of the sensor noise and dropout (folded with k)
     sensors: SensorParams  # sensor models between plant and controller
     model: ControllerModel | None = None  # the controller's own model; None = perfect (see above)
+    safety: SafetyParams | None = None  # the safety monitor (`_safety`); None = none, 112 kPa flag limit
+    faults: Faults | None = None  # injected sensor and actuator faults (`_faults`); None = none
 
 
 class Scenario(NamedTuple):
@@ -81,12 +98,22 @@ class Scenario(NamedTuple):
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
 
 
+class GuardState(NamedTuple):
+    """State of the layers around the controller: the safety monitor and the injected faults
+    (each None when absent), and the monitor's flags of the last period."""
+
+    safety: SafetyState | None
+    faults: FaultState | None
+    flags: jnp.ndarray  # () int
+
+
 class LoopState(NamedTuple):
     plant: PlantState
     truth: Signals  # the plant's signals at the current step
     sensors: SensorState
     controller: ControllerState
     status: jnp.ndarray  # () int
+    guard: GuardState | None = None  # None without safety monitor and faults
 
 
 def _check_scenario(scenario: Scenario):
@@ -116,12 +143,38 @@ def make_controller(params: SimParams, scenario: Scenario) -> Controller:
 
 
 def control_period(ctrl: Controller, sensors: SensorParams, layout: SensorLayout, seed,
-                   sstate: SensorState, cstate: ControllerState, truth: Signals, k):
-    """Sensors then controller for period k: returns (Command, measurement, SensorState,
-    ControllerState). The one code path of `simulate` and of `run_closed_loop`."""
+                   sstate: SensorState, cstate: ControllerState, truth: Signals, k,
+                   safety: SafetyParams | None = None, faults: Faults | None = None,
+                   guard: GuardState | None = None):
+    """Sensors, (sensor faults,) controller, (safety monitor, actuator faults) for period k.
+
+    Returns (Command, measurement, SensorState, ControllerState), and the new GuardState
+    as a fifth element when `guard` (from `guard_init`) is given; Command.tau is the force
+    that reaches the plant. The one code path of `simulate` and of `run_closed_loop`.
+    """
     measurement, sstate = sense(sensors, layout, sstate, truth, sensor_key(seed, k))
+    if guard is None:
+        command, cstate = controller_step(ctrl, cstate, measurement, k)
+        return command, measurement, sstate, cstate
+    t = jnp.asarray(k, dtype=jnp.float64) * ctrl.dt
+    fstate, sfstate, flags = guard.faults, guard.safety, jnp.asarray(0)
+    if faults is not None:
+        measurement, fstate = faulty_measurement(faults, fstate, measurement, t)
     command, cstate = controller_step(ctrl, cstate, measurement, k)
-    return command, measurement, sstate, cstate
+    if safety is not None:
+        command, sfstate, flags = safety_update(safety, sfstate, measurement, command, t)
+    if faults is not None:
+        tau, fstate = faulty_actuators(faults, fstate, command.tau, t)
+        command = command._replace(tau=tau)
+    return command, measurement, sstate, cstate, GuardState(sfstate, fstate, flags)
+
+
+def guard_init(safety: SafetyParams | None, faults: Faults | None, measurement0: Signals):
+    """The GuardState before period 0 (None when there is neither monitor nor fault)."""
+    if safety is None and faults is None:
+        return None
+    return GuardState(None if safety is None else safety_init(measurement0),
+                      None if faults is None else fault_init(measurement0), jnp.asarray(0))
 
 
 def control_init(ctrl: Controller, layout: SensorLayout, truth0: Signals):
@@ -130,7 +183,12 @@ def control_init(ctrl: Controller, layout: SensorLayout, truth0: Signals):
     return sstate, controller_init(ctrl, sstate.filtered)  # what the sensors last gave
 
 
-def _status(brace, q, tau, mech_new, status_prev):
+def _status(brace, q, tau, mech_new, status_prev, wrench=None, max_pressure_kpa=DEFAULT_MAX_PRESSURE_KPA):
+    """Status bookkeeping of one step: (diverged, status, stroke, max |tau|, flags, pressure).
+
+    q, tau: the step's pose and actuator forces; mech_new: the state after it; wrench (18,)
+    the plant's interaction wrench at q (pressure = max over rings of |F_x| / contact area,
+    kPa; None: 0). flags: the FLAG_* bits of this step (force, stroke, pressure, diverged)."""
     finite = jnp.all(jnp.isfinite(mech_new.q)) & jnp.all(jnp.isfinite(mech_new.qd))
     q_rings = jnp.where(finite, mech_new.q, 0.0).reshape(3, 6)
     sane = (jnp.max(jnp.abs(q_rings[:, :3])) < _MAX_TRANSLATION) & (
@@ -141,7 +199,25 @@ def _status(brace, q, tau, mech_new, status_prev):
     over_limit = (stroke > jnp.min(brace.stroke)) | (tau_abs > jnp.min(brace.max_force))
     status = jnp.where(diverged, STATUS_DIVERGED,
                        jnp.maximum(status_prev, jnp.where(over_limit, STATUS_LIMIT, STATUS_OK)))
-    return diverged, status, stroke, tau_abs
+    pressure = (jnp.asarray(0.0) if wrench is None else
+                jnp.max(jnp.abs(jnp.asarray(wrench)[jnp.asarray(X_INDICES)])) / CONTACT_AREA_M2 / 1e3)
+    flags = (jnp.where(tau_abs > jnp.min(brace.max_force), FLAG_FORCE_LIMIT, 0)
+             | jnp.where(stroke > jnp.min(brace.stroke), FLAG_STROKE_LIMIT, 0)
+             | jnp.where(pressure > max_pressure_kpa, FLAG_PRESSURE_LIMIT, 0)
+             | jnp.where(diverged, FLAG_DIVERGED, 0))
+    return diverged, status, stroke, tau_abs, flags, pressure
+
+
+def _pinned_flag(ctrl_params: ControllerParams, cstate: ControllerState):
+    """FLAG_ESTIMATOR_PINNED when some ring's trace(P) sits at its bound this period."""
+    trace = jnp.trace(cstate.rls.covariance, axis1=-2, axis2=-1)
+    return jnp.where(jnp.any(trace >= ctrl_params.rls.covariance_max_trace * (1 - 1e-9)),
+                     FLAG_ESTIMATOR_PINNED, 0)
+
+
+def max_pressure_kpa(params: SimParams):
+    """The pad pressure (kPa) above which a step is flagged: the monitor's, else 112 kPa."""
+    return DEFAULT_MAX_PRESSURE_KPA if params.safety is None else params.safety.max_pressure_kpa
 
 
 def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
@@ -149,19 +225,25 @@ def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
     returns (LoopState, Trajectory record). The scan body; public for profiling."""
     ctrl = make_controller(params, scenario)
     q, qd = carry.plant.mech
-    command, _, sstate, cstate = control_period(ctrl, params.sensors, scenario.sensors, params.seed,
-                                                carry.sensors, carry.controller, carry.truth, k)
+    out = control_period(ctrl, params.sensors, scenario.sensors, params.seed, carry.sensors,
+                         carry.controller, carry.truth, k, params.safety, params.faults, carry.guard)
+    command, _, sstate, cstate = out[:4]
+    guard = out[4] if carry.guard is not None else None
     tau = command.tau
     # same brace, same state: the controller's terms are the plant's
     shared = params.model is None and scenario.sensors.exact_state
     pstate, truth, qdd = jax_plant_step(params.brace, params.torso, carry.plant, tau, scenario.dt,
                                         scenario.integrator, command.terms if shared else None)
-    diverged, status, stroke, tau_abs = _status(params.brace, q, tau, pstate.mech, carry.status)
+    diverged, status, stroke, tau_abs, flags, pressure = _status(
+        params.brace, q, tau, pstate.mech, carry.status, carry.truth.wrench, max_pressure_kpa(params))
+    flags = flags | _pinned_flag(params.controller, cstate)
+    if guard is not None:
+        flags = flags | guard.flags
 
     def keep(new, old):  # freeze everything once diverged
         return jax.tree.map(lambda a, b: jnp.where(diverged, b, a), new, old)
 
-    new_carry = keep(LoopState(pstate, truth, sstate, cstate, status), carry)._replace(status=status)
+    new_carry = keep(LoopState(pstate, truth, sstate, cstate, status, guard), carry)._replace(status=status)
     record = Trajectory(
         t=jnp.asarray(k, dtype=jnp.float64) * scenario.dt,
         x=q[jnp.asarray(X_INDICES)],
@@ -172,6 +254,8 @@ def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
         tau_abs_max=tau_abs,
         stroke_abs_max=stroke,
         status=status,
+        flags=flags,
+        pressure_kpa=pressure,
         full=(q, qd, qdd, tau) if scenario.record_full else (),
     )
     return new_carry, record
@@ -181,7 +265,8 @@ def loop_init(params: SimParams, scenario: Scenario) -> LoopState:
     """The LoopState at t = 0 (plant at rest at reference.initial_offset)."""
     pstate, truth = jax_plant_init(params.torso, State(params.reference.initial_offset, jnp.zeros(18)))
     sstate, cstate = control_init(make_controller(params, scenario), scenario.sensors, truth)
-    return LoopState(pstate, truth, sstate, cstate, jnp.asarray(STATUS_OK))
+    guard = guard_init(params.safety, params.faults, sstate.filtered)
+    return LoopState(pstate, truth, sstate, cstate, jnp.asarray(STATUS_OK), guard)
 
 
 @partial(jax.jit, static_argnames=("scenario",))
@@ -222,24 +307,30 @@ class ClosedLoopRun(NamedTuple):
 
 
 def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: SensorParams,
-                    layout: SensorLayout = SensorLayout(), seed=0) -> ClosedLoopRun:
+                    layout: SensorLayout = SensorLayout(), seed=0, safety: SafetyParams | None = None,
+                    faults: Faults | None = None) -> ClosedLoopRun:
     """The closed loop around any plant (`jaxbrace._plants`), one period after another.
 
     Runs the very `control_period` (sensors, then `controller_step`) that the scan of
     `simulate` runs; only the plant differs. The plant's dt must equal controller.dt.
     A plant that raises FloatingPointError, or a non-finite or absurd state, ends the run
-    with STATUS_DIVERGED (the remaining records repeat the last state).
+    with STATUS_DIVERGED (the remaining records repeat the last state). safety, faults: the
+    safety monitor and injected faults of `simulate` (`SimParams.safety`, `.faults`).
     """
     if abs(plant.dt - controller.dt) > 1e-15:
         raise ValueError(f"plant dt {plant.dt} differs from the controller's dt {controller.dt}")
     seed = jnp.asarray(seed, dtype=jnp.uint32)
     state, truth = plant.init()
     sstate, cstate = _control_init_jit(controller, layout, truth)
+    guard = guard_init(safety, faults, sstate.filtered)
+    p_max = DEFAULT_MAX_PRESSURE_KPA if safety is None else safety.max_pressure_kpa
     status = jnp.asarray(STATUS_OK)
     rows, extras = [], []
     for k in range(n_steps):
-        command, _, sstate, cstate = _control_period_jit(controller, sensors, layout, seed, sstate,
-                                                         cstate, truth, k)
+        out = _control_period_jit(controller, sensors, layout, seed, sstate, cstate, truth, k,
+                                  safety, faults, guard)
+        command, _, sstate, cstate = out[:4]
+        guard = out[4] if guard is not None else None
         tau = np.asarray(command.tau)
         q = truth.q
         extras.append(plant.extras(state) if hasattr(plant, "extras") else {})
@@ -248,11 +339,15 @@ def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: Sensor
             mech_new = State(new_truth.q, new_truth.qd)
         except FloatingPointError:
             new_state, new_truth, mech_new = state, truth, State(jnp.full(18, jnp.nan), truth.qd)
-        _, status, stroke, tau_abs = _status_jit(plant.brace, q, tau, mech_new, status)
+        _, status, stroke, tau_abs, flags, pressure = _status_jit(plant.brace, q, tau, mech_new, status,
+                                                                  truth.wrench, p_max)
+        flags = flags | _pinned_flag(controller.params, cstate)
+        if guard is not None:
+            flags = flags | guard.flags
         rows.append(Trajectory(
             t=k * controller.dt, x=np.asarray(q)[list(X_INDICES)], x_desired=command.x_desired,
             x_virtual=command.x_virtual, force=command.force, theta_hat=command.theta_hat,
-            tau_abs_max=tau_abs, stroke_abs_max=stroke, status=status,
+            tau_abs_max=tau_abs, stroke_abs_max=stroke, status=status, flags=flags, pressure_kpa=pressure,
             full=(np.asarray(q), np.asarray(truth.qd), np.asarray(truth.wrench), tau)))
         if int(status) == STATUS_DIVERGED:
             rows += [rows[-1]._replace(t=j * controller.dt) for j in range(k + 1, n_steps)]

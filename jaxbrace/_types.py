@@ -63,6 +63,35 @@ STATUS_LIMIT = 1  # an actuator force or stroke limit was exceeded at some step 
 STATUS_DIVERGED = 2  # non-finite or absurd state; the state is frozen from then on
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_LIMIT: "limit hit", STATUS_DIVERGED: "diverged"}
 
+# Status flags: bits of an int (Trajectory.flags per step, Metrics.status_flags per run) that
+# say *what* happened; STATUS_* above stays the worst-case code. `flag_names(flags)` reads them.
+FLAG_FORCE_LIMIT = 1  # some |actuator force| over brace.max_force
+FLAG_STROKE_LIMIT = 2  # some |leg length - home length| over brace.stroke
+FLAG_PRESSURE_LIMIT = 4  # the plant's pad pressure |F_x| / CONTACT_AREA_M2 over the maximum (112 kPa)
+FLAG_DIVERGED = 8  # non-finite or absurd state (STATUS_DIVERGED)
+FLAG_ESTIMATOR_UNPHYSICAL = 16  # M^, C^ or K^ <= 0 after the warm-up (Metrics only)
+FLAG_ESTIMATOR_PINNED = 32  # trace(P) at its bound for most of the run after the warm-up (Metrics only)
+FLAG_NONFINITE_METRIC = 64  # some metric is NaN or infinite (Metrics only)
+FLAG_SATURATED = 128  # the safety layer clipped an actuator force command
+FLAG_SENSOR_FAULT = 256  # the safety monitor saw a non-finite, jumping or frozen measurement
+FLAG_TRACKING_FAULT = 512  # the safety monitor saw the pose leave the commanded one (actuator fault?)
+FLAG_SAFETY_STOP = 1024  # the safety monitor stopped the move and released to its safe pose
+FLAG_NAMES = {FLAG_FORCE_LIMIT: "force limit", FLAG_STROKE_LIMIT: "stroke limit",
+              FLAG_PRESSURE_LIMIT: "pressure limit", FLAG_DIVERGED: "diverged",
+              FLAG_ESTIMATOR_UNPHYSICAL: "estimator unphysical",
+              FLAG_ESTIMATOR_PINNED: "estimator covariance pinned",
+              FLAG_NONFINITE_METRIC: "non-finite metric", FLAG_SATURATED: "force saturated",
+              FLAG_SENSOR_FAULT: "sensor fault", FLAG_TRACKING_FAULT: "tracking fault",
+              FLAG_SAFETY_STOP: "safety stop"}
+# A run with any of these is not a valid sample for statistics (its numbers mean nothing).
+INVALID_FLAGS = FLAG_DIVERGED | FLAG_NONFINITE_METRIC
+
+
+def flag_names(flags) -> tuple:
+    """The names of the bits set in an int of status flags, lowest bit first."""
+    flags = int(flags)
+    return tuple(name for bit, name in FLAG_NAMES.items() if flags & bit)
+
 
 class Trajectory(NamedTuple):
     """Per-step records, each with a leading time axis (n_steps,)."""
@@ -76,4 +105,6 @@ class Trajectory(NamedTuple):
     tau_abs_max: jnp.ndarray  # (n,) max |actuator force| (N)
     stroke_abs_max: jnp.ndarray  # (n,) max |leg length - home length| (m)
     status: jnp.ndarray  # (n,) running status
+    flags: jnp.ndarray  # (n,) int status flags of each step (FLAG_*), not accumulated
+    pressure_kpa: jnp.ndarray  # (n,) the plant's peak pad pressure over the rings (kPa)
     full: tuple = ()  # (q, qd, qdd, tau) each (n, 18) when scenario.record_full
