@@ -151,6 +151,7 @@ from ._sensors import sensor_init as sensor_init
 from ._sensors import sensor_key as sensor_key
 from ._loading import Sensors as Sensors
 from ._loading import load_sensors as load_sensors
+from ._loading import load_safety as load_safety
 from ._plants import FEPlant as FEPlant
 from ._plants import JaxPlant as JaxPlant
 from ._plants import MujocoPlant as MujocoPlant

@@ -28,7 +28,7 @@ DEFAULT_BRACE = CONFIG_DIR / "brace.toml"
 DEFAULT_TORSO = CONFIG_DIR / "torso.toml"
 DEFAULT_SCENARIO = CONFIG_DIR / "scenario.toml"
 # The files a `--config DIR` folder may hold (tuning.toml is read by `tuning`).
-CONFIG_NAMES = ("brace", "torso", "controller", "scenario", "sensors", "tuning")
+CONFIG_NAMES = ("brace", "torso", "controller", "scenario", "sensors", "safety", "tuning")
 
 
 def config_paths(config_dir=None) -> dict:
@@ -143,7 +143,9 @@ class _Reader:
     def done(self):
         unknown = sorted(set(self.table) - self.used)
         if unknown:
-            self.fail(unknown[0], f"unknown key (known keys: {sorted(self.used)})")
+            close = difflib.get_close_matches(unknown[0], sorted(self.used), n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            self.fail(unknown[0], f"unknown key (known keys: {sorted(self.used)}){hint}")
 
 
 def _read_toml(path):
@@ -160,7 +162,9 @@ def _read_toml(path):
 def _check_sections(path, data, known):
     unknown = sorted(set(data) - set(known))
     if unknown:
-        raise ConfigError(f"{path}: [{unknown[0]}]: unknown section (known: {sorted(known)})")
+        close = difflib.get_close_matches(unknown[0], sorted(known), n=1)
+        hint = f"; did you mean [{close[0]}]?" if close else ""
+        raise ConfigError(f"{path}: [{unknown[0]}]: unknown section (known: {sorted(known)}){hint}")
 
 
 def _check_inertia(reader, key, diag):
@@ -428,3 +432,37 @@ def load_sensors_dict(path=None):
                                      "velocity sensors (with exact_state they pass the plant's values)")
         channels[name] = out
     return dict(path=path, seed=int(seed), exact_state=exact, channels=channels)
+
+
+DEFAULT_SAFETY = CONFIG_DIR / "safety.toml"
+DEFAULT_MAX_PRESSURE_KPA = 112.0  # as jaxbrace._safety
+
+
+def load_safety_dict(path=None):
+    """Read and validate a safety config; returns dict(path, enabled, max_pressure_kpa,
+    max_wrench_jump_n, stale_periods, max_tracking_error (m), release_time_s, hold_kp, hold_kd)."""
+    path, data = _read_toml(DEFAULT_SAFETY if path is None else path)
+    _check_sections(path, data, ["limits", "monitor"])
+    lim = _Reader(path, data, "limits")
+    p_max = lim.number("max_pressure_kpa", positive=True, default=DEFAULT_MAX_PRESSURE_KPA, maximum=1e4)
+    lim.done()
+    lim.plausible("max_pressure_kpa", p_max, 5.0, 500.0, "kPa", "an in-brace pad pressure limit")
+    if "monitor" not in data:
+        data = dict(data, monitor={})
+    mon = _Reader(path, data, "monitor")
+    mon.used.add("enabled")
+    enabled = mon.table.get("enabled", False)
+    if not isinstance(enabled, bool):
+        mon.fail("enabled", f"expected true or false, got {enabled!r}")
+    out = dict(path=path, enabled=enabled, max_pressure_kpa=p_max,
+               max_wrench_jump_n=mon.number("max_wrench_jump_n", positive=True, default=20.0),
+               stale_periods=mon.number("stale_periods", positive=True, default=25.0),
+               max_tracking_error=mon.number("max_tracking_error_mm", positive=True, default=10.0,
+                                             maximum=MAX_MOVE_MM) * MM,
+               release_time_s=mon.number("release_time_s", positive=True, default=1.0, maximum=60.0),
+               hold_kp=mon.number("hold_kp", positive=True, default=400.0),
+               hold_kd=mon.number("hold_kd", positive=True, default=40.0))
+    if out["stale_periods"] != int(out["stale_periods"]) or out["stale_periods"] < 2:
+        mon.fail("stale_periods", f"expected a whole number of periods >= 2, got {out['stale_periods']}")
+    mon.done()
+    return out

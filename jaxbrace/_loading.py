@@ -12,12 +12,14 @@ from ._config import (
     config_paths,
     load_brace_arrays,
     load_controller_dict,
+    load_safety_dict,
     load_scenario_dict,
     load_sensors_dict,
     load_torso_arrays,
 )
 from ._control import ControllerParams
 from ._rls import RLSParams
+from ._safety import DEFAULT_MAX_PRESSURE_KPA, SafetyParams, default_safety
 from ._sensors import ChannelParams, SensorLayout, SensorParams, lowpass_alpha
 from ._simulate import Scenario, SimParams
 from ._trajectory import Reference, make_reference
@@ -163,12 +165,31 @@ def load_params(brace_path=None, torso_path=None, controller_path=None, scenario
                        load_sensors(sensors_path, sc["dt"]), sc)
 
 
+def load_safety(path=None, brace: Brace | None = None, reference: Reference | None = None) -> SafetyParams | None:
+    """The safety monitor of `configs/safety.toml` (`None`: the packaged file) for a brace (its
+    force and stroke limits; None = the packaged brace) releasing to the start of `reference`.
+
+    None when the monitor is off and the pressure limit is the default 112 kPa (then the
+    loop runs without the monitor's code path; runs are flagged at 112 kPa). With the monitor
+    off and another limit, SafetyParams with monitor = 0: flags only, no force changed."""
+    cfg = load_safety_dict(path)
+    if not cfg["enabled"] and cfg["max_pressure_kpa"] == DEFAULT_MAX_PRESSURE_KPA:
+        return None
+    brace = load_config(None) if brace is None else brace
+    return default_safety(brace, reference, max_pressure_kpa=cfg["max_pressure_kpa"],
+                          max_wrench_jump=cfg["max_wrench_jump_n"], stale_periods=cfg["stale_periods"],
+                          max_tracking_error=cfg["max_tracking_error"], release_time=cfg["release_time_s"],
+                          hold_kp=cfg["hold_kp"], hold_kd=cfg["hold_kd"], monitor=cfg["enabled"])
+
+
 def load_setup(config_dir=None, controller="npic", record_full=False) -> Setup:
     """Setup(params, scenario, controller config) from a `--config` folder (`jb.config_paths`;
-    None = the packaged configs), each of brace, torso, controller, scenario, sensors read once."""
+    None = the packaged configs), each of brace, torso, controller, scenario, sensors, safety
+    read once (`load_safety`: None = no monitor)."""
     paths = config_paths(config_dir)
     _, _, sc = load_scenario_dict(paths["scenario"])
     cc = load_controller(paths["controller"])
     sensors = load_sensors(paths["sensors"], sc["dt"])
     params = _sim_params(load_config(paths["brace"]), load_torso(paths["torso"]), cc, sensors, sc)
+    params = params._replace(safety=load_safety(paths["safety"], params.brace, params.reference))
     return Setup(params, _scenario(sc, controller, cc.options, sensors.layout, record_full), cc)

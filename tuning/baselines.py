@@ -25,10 +25,13 @@ def _candidates(base: jb.SimParams, spec: P.Spec, us: np.ndarray) -> jb.SimParam
 
 def cma_es(evaluator: BatchEvaluator, base: jb.SimParams, spec: P.Spec, u0, cfg: dict,
            max_rollouts: int, max_seconds: float | None = None) -> dict:
-    """Run CMA-ES until max_rollouts (or max_seconds of evaluation wall time).
+    """Run CMA-ES for whole generations until max_rollouts rollouts (the budget; the same
+    config and seed give the same run). max_seconds: an extra wall-time cap (not
+    reproducible; None, the default, in every job).
 
     Returns dict(best_u, best_x, best_loss, history=[{generation, rollouts, time_s, loss,
-    best_loss}]). Diverged candidates carry the divergence penalty of the loss.
+    best_loss}]). Diverged candidates carry the divergence penalty of the loss; a
+    non-finite loss counts as 1e12.
     """
     import cma
 

@@ -94,7 +94,7 @@ SCHEMA = {
     "cma": {"sigma0": _number(0.0, 1.0, lo_open=True, default=0.15),
             "popsize": _number(2, 10**4, integer=True, default=10),
             "seed": _number(0, 2**32 - 1, integer=True, default=1),
-            "time_factor": _number(0.0, 1e3, lo_open=True, default=1.0)},
+            "max_rollouts": _number(1, 10**7, integer=True, default=200)},
     "robust": {"n_train": _number(1, 10**5, integer=True, default=16),
                "n_heldout": _number(1, 10**6, integer=True, default=200),
                "max_iters": _number(1, 10**5, integer=True, default=12),

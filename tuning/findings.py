@@ -154,7 +154,7 @@ def gains_vs_sets(s, files) -> dict | None:
     eq = min(traced, key=lambda r: r["impedance_mpe"]) if traced else None
     return dict(
         rows=rows, gain_values=values, gains_source=gains_source, target=target,
-        iterations=g["iterations"], time_factor=c.get("time_factor"),
+        iterations=g["iterations"], time_factor=c.get("time_factor"), max_rollouts=c.get("max_rollouts"),
         divergence=_get(cfg, "loss", "divergence"),
         tuned_gains=g["gains"],
         mass_unweighted=not cfg.get("loss", {}).get("mass_mpe"),
@@ -239,7 +239,7 @@ def optimisers(s, files) -> dict | None:
         cma_at_grad_time=c.get("best_loss_at_gradient_wall_time"),
         grad_compile_s=g.get("compile_s"), cma_compile_s=c.get("compile_s"),
         grad_mode=_get(cfg, "tuner", "grad_mode"), popsize=_get(cfg, "cma", "popsize"),
-        time_factor=c.get("time_factor"), cma_rollouts=c["rollouts"], cma_seconds=c["seconds"], cma_loss=c["loss"],
+        time_factor=c.get("time_factor"), max_rollouts=c.get("max_rollouts"), cma_rollouts=c["rollouts"], cma_seconds=c["seconds"], cma_loss=c["loss"],
         cma_lower=c["loss"] < g["loss"], cma_at_bound=at_bound,
         s_per_iter=s_per_iter, s_per_rollout=s_per_rollout, rollouts_per_iter=s_per_iter / s_per_rollout)
 

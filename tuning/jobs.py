@@ -28,7 +28,7 @@ from .tuner import tune
 
 JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "report")
 # What --quick changes (a smoke run of every job in a few minutes; numbers not for reports).
-QUICK = dict(tuner=dict(max_iters=3), cma=dict(time_factor=1.0, popsize=8),
+QUICK = dict(tuner=dict(max_iters=3), cma=dict(max_rollouts=16, popsize=8),
              monte_carlo=dict(n_patients=40), robust=dict(n_train=4, n_heldout=8, max_iters=2),
              pareto=dict(max_iters=2, weights=[0.5]), sweep=dict(n=4),
              landscape=dict(tied_n=5, pairs_n=3, kd_n=4))
@@ -161,14 +161,13 @@ def job_tune(ctx: Context, resume=False):
                fingerprint=fingerprint(cfg, ctx.base, "tune"))
     log(f"gradient: best loss {res.best_loss:.4f} after {len(res.history)} iterations, "
          f"{res.state.elapsed_s:.1f} s")
-    # CMA-ES on the same loss and the same wall time (compile excluded for both)
+    # CMA-ES on the same loss with a budget in rollouts (reproducible; compile excluded for both)
     ev_pop = ctx.evaluator("npic", chunk=int(cfg["cma"]["popsize"]))
     t = time.perf_counter()
     ev_pop(O.broadcast(base, 1))
     compile_cma = time.perf_counter() - t
-    factor = float(cfg["cma"].get("time_factor", 1.0))
-    cm = baselines.cma_es(ev_pop, base, spec, np.asarray(u0), cfg, max_rollouts=10**6,
-                          max_seconds=max(factor * res.state.elapsed_s, 1.0))
+    budget = int(cfg["cma"]["max_rollouts"])
+    cm = baselines.cma_es(ev_pop, base, spec, np.asarray(u0), cfg, max_rollouts=budget)
     same_time = [r for r in cm["history"] if r["time_s"] <= res.state.elapsed_s]
     cma_at_equal_time = same_time[-1]["best_loss"] if same_time else float("nan")
     log(f"CMA-ES: best loss {cm['best_loss']:.4f} after {cm['history'][-1]['rollouts']} rollouts")
@@ -189,7 +188,7 @@ def job_tune(ctx: Context, resume=False):
                       seconds_to_1pct=_to_within(res.history, "time_s", target),
                       final_terms={k: v for k, v in res.history[-1].items()
                                    if k in ("position_mpe", "stiffness_mpe", "mass_mpe", "damping_mpe")}),
-        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"], time_factor=factor,
+        cma=dict(gains=_gains(spec, cm["best_x"]), loss=cm["best_loss"], max_rollouts=budget,
                  best_loss_at_gradient_wall_time=cma_at_equal_time,
                  rollouts=cm["history"][-1]["rollouts"], seconds=cm["history"][-1]["time_s"],
                  compile_s=compile_cma,
@@ -278,7 +277,7 @@ def job_robust(ctx: Context):
             idx = np.arange(off + sl.start, off + sl.stop)
             loss = loss_all[idx]
             st = np.asarray(m_all.status)[idx]
-            ok = st != jb.STATUS_DIVERGED
+            ok = (st != jb.STATUS_DIVERGED) & ((np.asarray(m_all.status_flags)[idx] & jb.INVALID_FLAGS) == 0)
             k = max(1, int(round((1 - alpha) * len(loss))))
             pm = np.asarray(m_all.position_mpe)[idx][ok]
             sm = np.asarray(m_all.stiffness_mpe)[idx][ok]

@@ -4,8 +4,9 @@ Patients differ in their torso's x stiffness, damping and mass per ring (the oth
 DOFs keep the configured torso): stiffness ~ N(2758.34, 361.22) N/m (paper ref [13])
 and damping, mass ~ N(nominal, (cv * nominal)^2), each truncated to positive values,
 independent per ring, from a fixed seed. Rollouts run through a BatchEvaluator
-(vmapped, fixed chunk). Statistics are over the patients whose run did not diverge;
-diverged patients are counted and listed, never averaged in.
+(vmapped, fixed chunk). Statistics are over the valid patients (not diverged, every
+metric and the loss finite); invalid patients are counted and listed, never averaged in,
+and every status flag (pressure limit, estimator unphysical, ...) is counted.
 """
 
 import jax
@@ -66,12 +67,17 @@ def statistics(values: np.ndarray, ok: np.ndarray) -> dict:
 
 
 def summarise(loss, terms, metrics) -> dict:
-    """Counts per status and statistics of the loss, its terms and the Metrics."""
+    """Counts per status and per status flag, and statistics of the loss, its terms and the
+    Metrics over the valid patients (`jb.is_valid`: not diverged, every metric finite)."""
     status = np.asarray(metrics.status)
-    ok = status != jb.STATUS_DIVERGED
-    out = dict(n_patients=int(status.size),
+    flags = np.asarray(metrics.status_flags)
+    ok = (status != jb.STATUS_DIVERGED) & ((flags & jb.INVALID_FLAGS) == 0)
+    ok &= np.isfinite(np.asarray(loss, float))
+    out = dict(n_patients=int(status.size), n_valid=int(np.sum(ok)),
                status_counts={jb.STATUS_NAMES[s]: int(np.sum(status == s)) for s in jb.STATUS_NAMES},
-               diverged_patients=np.flatnonzero(~ok).tolist())
+               flag_counts={name: int(np.sum((flags & bit) != 0)) for bit, name in jb.FLAG_NAMES.items()},
+               diverged_patients=np.flatnonzero(status == jb.STATUS_DIVERGED).tolist(),
+               invalid_patients=np.flatnonzero(~ok).tolist())
     out["loss"] = statistics(loss, ok)
     out["terms"] = {k: statistics(v, ok) for k, v in terms.items() if k != "diverged"}
     out["metrics"] = {k: statistics(getattr(metrics, k), ok) for k in STAT_METRICS}

@@ -27,11 +27,17 @@ def _one(params, scenario, pressure_kpa, remat=True):
             jb.compute_metrics(traj, params.controller, disp_x))
 
 
+# The value of an invalid rollout whose loss is not even finite (a large constant, no gradient).
+INVALID_LOSS = 1e6
+
+
 def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg: dict,
                    torsos=None, risk: str = "mean", remat: bool = True):
     """f(u) -> (loss, aux). torsos: a Torso with a leading patient axis, or None (nominal).
 
-    aux: dict of the loss terms (mean over patients), 'n_diverged', 'loss_per_patient'.
+    aux: dict of the loss terms (mean over patients), 'n_diverged', 'n_invalid' (diverged or a
+    non-finite metric: such a patient's loss is kept, INVALID_LOSS if not finite, and its
+    gradient is zero), 'flags' (OR of the patients' status flags), 'loss_per_patient'.
     With a batch, f(u, patient_weights) weighs the sorted per-patient losses instead
     (one compiled function serves the mean and CVaR; see `risk_weights`).
     """
@@ -42,14 +48,20 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
-        terms, _ = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat)
-        return losses.total(terms, weights), terms
+        terms, metrics = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat)
+        loss = losses.total(terms, weights)
+        # an invalid rollout (diverged, non-finite metric) keeps its value (with the divergence
+        # penalty) but gives no gradient: its sensitivities describe a frozen, absurd state
+        invalid = ~jb.is_valid(metrics)
+        loss = jnp.where(invalid, jax.lax.stop_gradient(jnp.where(jnp.isfinite(loss), loss, INVALID_LOSS)), loss)
+        return loss, dict(terms, invalid=invalid.astype(jnp.float64)), metrics.status_flags
 
     def f(u, patient_weights=None):
         if torsos is None:
-            loss, terms = per_patient(base.torso, u)
-            return loss, dict(terms, n_diverged=terms["diverged"], loss_per_patient=loss[None])
-        per, terms = jax.vmap(per_patient, in_axes=(0, None))(torsos, u)
+            loss, terms, flags = per_patient(base.torso, u)
+            return loss, dict(terms, n_diverged=terms["diverged"], n_invalid=terms["invalid"],
+                              flags=flags, loss_per_patient=loss[None])
+        per, terms, flags = jax.vmap(per_patient, in_axes=(0, None))(torsos, u)
         if patient_weights is not None:  # weights on the sorted losses (mean, CVaR, ...)
             loss = jnp.sum(jnp.sort(per) * patient_weights)
         elif risk == "cvar":
@@ -58,6 +70,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
             loss = jnp.mean(per)
         aux = {k: jnp.mean(v) for k, v in terms.items()}
         aux["n_diverged"] = jnp.sum(terms["diverged"])
+        aux["n_invalid"] = jnp.sum(terms["invalid"])
+        aux["flags"] = jax.lax.reduce(flags, jnp.asarray(0, flags.dtype), jax.lax.bitwise_or, (0,))
         aux["loss_per_patient"] = per
         return loss, aux
 

@@ -287,7 +287,8 @@ def _sec_gains(f):
         elif r["kind"] == "gradient":
             label = f"Adam (gradient), {g['iterations']} it."
         else:
-            label = f"CMA-ES, {_g(g['time_factor'])}x the wall time"
+            label = (f"CMA-ES, {g['max_rollouts']} rollouts" if g.get("max_rollouts") is not None
+                     else f"CMA-ES, {_g(g['time_factor'])}x the wall time")
         loss = _g(r["loss"]) if r["loss"] > 1e4 else _n(r["loss"], 3)
         rows.append([label, f"**{loss}**" if r["within_1pct"] else loss,
                      _n(r["position_mpe"], 3) if r["status"] != "diverged" else _n(r["position_mpe"], 1),
@@ -395,7 +396,9 @@ def _sec_optimisers(f):
         f"{_n(o['cma_at_grad_time'], 3)}. Compile times excluded from both and reported separately "
         f"({MODES.get(o['grad_mode'], o['grad_mode'])}-mode gradient "
         f"{_n(o['grad_compile_s'], 0)} s, vmapped population of {o['popsize']}: {_n(o['cma_compile_s'], 0)} s).")
-    txt = f"CMA-ES, given {_g(o['time_factor'])} times the time ({o['cma_rollouts']} rollouts), "
+    txt = (f"CMA-ES, given a budget of {o['max_rollouts']} rollouts ({o['cma_rollouts']} run), "
+           if o.get("max_rollouts") is not None else
+           f"CMA-ES, given {_g(o['time_factor'])} times the time ({o['cma_rollouts']} rollouts), ")
     if o["cma_lower"]:
         bound = "; ".join(f"{n.upper()} at its {side} bound {_g(v)}" for n, side, v in o["cma_at_bound"])
         txt += (f"then finds a lower point ({_n(o['cma_loss'], 3)})"
@@ -414,8 +417,11 @@ def _sec_optimisers(f):
         L.append(f"CMA-ES's population of {o['popsize']} is split over {m['xla_devices']} XLA devices while the "
                  "gradient's one rollout uses one, which favours CMA-ES in seconds, not in rollouts.")
     L.append(
-        f"In rollouts the comparison does not depend on machine load; in seconds it does (CMA-ES runs for "
-        f"{_g(o['time_factor'])} x the gradient's wall time, so how far it gets moves with load and device split). "
+        (f"CMA-ES's budget is {o['max_rollouts']} rollouts, so its run is the same on any machine; "
+         "its seconds, and its loss at the gradient's wall time, move with load and device split. "
+         if o.get("max_rollouts") is not None else
+         f"In rollouts the comparison does not depend on machine load; in seconds it does (CMA-ES runs for "
+         f"{_g(o['time_factor'])} x the gradient's wall time, so how far it gets moves with load and device split). ")
         + (f"In rollouts: the gradient reaches {_n(o['grad_at_1pct'], 2)} after {o['grad_rollouts_to_1pct']} "
            f"iterations; CMA-ES passes {_n(o['target'], 3)} after {o['cma_rollouts_to_1pct']} rollouts. "
            if o["grad_at_1pct"] is not None and o["cma_rollouts_to_1pct"] else "")

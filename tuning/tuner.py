@@ -5,7 +5,10 @@ mode (jax.jacfwd); if the rollout diverged or anything is non-finite, go back to
 best u so far and scale the learning rate by `backoff` (no crash, no NaN in the
 optimiser state); otherwise clip the gradient norm, take an optax step and project
 onto [0, 1]^n (the allowed ranges). Early stop after `patience` iterations without a
-relative improvement of `rel_tol`. Every iteration is a CSV row (loss, terms, gains,
+relative improvement of `rel_tol`. A batch with some invalid (diverged) patients
+still steps (their penalty is in the loss, their gradient zero); a run in which no
+iteration was valid raises TunerFailed (a JobError: one line, exit 2) instead of returning
+the start point. Every iteration is a CSV row (loss, terms, gains,
 wall time, rollouts) and, with `checkpoint`, a pickle from which a killed run resumes
 to the same result (the state is the whole of what the next step depends on).
 """
@@ -21,12 +24,16 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxbrace.experiments.files import CheckpointMismatch, write_bytes_atomic, write_csv
+from jaxbrace.experiments.files import CheckpointMismatch, JobError, write_bytes_atomic, write_csv
 from jaxbrace.experiments.progress import Progress
 
 from . import params as P
 
 OPTIMIZERS = {"adam": optax.adam, "sgd": optax.sgd, "adabelief": optax.adabelief}
+
+
+class TunerFailed(JobError):
+    """The tuner found no valid point: returning the start point would be a silent non-result."""
 
 
 class TunerState(NamedTuple):
@@ -107,7 +114,11 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         (loss, aux), grad = vg(jnp.asarray(state.u))
         loss, grad = float(loss), np.asarray(grad)
         n_div = float(aux["n_diverged"])
-        ok = np.isfinite(loss) and np.all(np.isfinite(grad)) and n_div == 0
+        n_pat = int(np.size(aux["loss_per_patient"]))
+        n_bad = float(aux.get("n_invalid", n_div))
+        # a step needs a finite loss and gradient and at least one valid patient; invalid
+        # patients in a batch carry their penalty in the loss and no gradient (objective.py)
+        ok = np.isfinite(loss) and np.all(np.isfinite(grad)) and n_bad < n_pat
         u_eval = state.u
         if ok:
             improved = loss < state.best_loss * (1 - float(cfg.get("rel_tol", 1e-4))) \
@@ -139,7 +150,7 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         row = dict(iteration=it, loss=loss, best_loss=state.best_loss, grad_norm=gnorm,
                    lr=float(cfg["learning_rate"]) * state.lr_scale, diverged=n_div, ok=int(ok),
                    time_s=state.elapsed_s, rollouts=it * int(np.size(aux["loss_per_patient"])))
-        row.update({k: float(v) for k, v in aux.items() if np.ndim(v) == 0 and k != "n_diverged"})
+        row.update({k: float(v) for k, v in aux.items() if np.ndim(v) == 0 and k not in ("n_diverged", "flags")})
         row.update(dict(zip(labels, np.asarray(P.to_physical(spec, u_eval)).tolist())))
         history.append(row)
         if log_path:
@@ -152,6 +163,12 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
         calls += 1
     if bar is not None:
         bar.close()
+    if not np.isfinite(state.best_loss) and (state.done or state.iteration >= max_iters):
+        raise TunerFailed(
+            f"tuner: no iteration of {state.iteration} gave a finite loss with a valid rollout "
+            f"({state.n_backoffs} back-offs; last: loss {history[-1]['loss'] if history else float('nan'):.4g}, "
+            f"{history[-1]['diverged'] if history else 0:g} diverged): the start point is not a result; "
+            "check the limits and ranges of the tuning config")
     best_x = np.asarray(P.to_physical(spec, jnp.asarray(state.best_u)))
     return TuneResult(np.asarray(state.best_u), best_x, float(state.best_loss), history, state)
 
