@@ -443,12 +443,11 @@ def load_safety_dict(path=None):
     max_wrench_jump_n, stale_periods, max_tracking_error (m), release_time_s, hold_kp, hold_kd)."""
     path, data = _read_toml(DEFAULT_SAFETY if path is None else path)
     _check_sections(path, data, ["limits", "monitor"])
+    data = {"limits": {}, "monitor": {}, **data}
     lim = _Reader(path, data, "limits")
     p_max = lim.number("max_pressure_kpa", positive=True, default=DEFAULT_MAX_PRESSURE_KPA, maximum=1e4)
     lim.done()
     lim.plausible("max_pressure_kpa", p_max, 5.0, 500.0, "kPa", "an in-brace pad pressure limit")
-    if "monitor" not in data:
-        data = dict(data, monitor={})
     mon = _Reader(path, data, "monitor")
     mon.used.add("enabled")
     enabled = mon.table.get("enabled", False)
