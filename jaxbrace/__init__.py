@@ -17,6 +17,7 @@ from ._types import State as State
 from ._types import Torso as Torso
 
 # Configs
+from ._config import CONFIG_DIR as CONFIG_DIR
 from ._config import ConfigError as ConfigError
 from ._config import ConfigWarning as ConfigWarning
 from ._config import config_paths as config_paths

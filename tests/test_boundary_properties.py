@@ -13,7 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import jaxbrace as jb
-from jaxbrace._config import DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SCENARIO, DEFAULT_SENSORS, DEFAULT_TORSO
+from jaxbrace._config import (DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SAFETY, DEFAULT_SCENARIO, DEFAULT_SENSORS,
+                              DEFAULT_TORSO)
 from jaxbrace.experiments.cli import build_parser
 from tuning import config as tuning_config
 
@@ -23,6 +24,7 @@ LOADERS = {
     "scenario": (jb.load_scenario_dict, DEFAULT_SCENARIO),
     "controller": (jb.load_controller, DEFAULT_CONTROLLER),
     "sensors": (jb.load_sensors, DEFAULT_SENSORS),
+    "safety": (jb.load_safety, DEFAULT_SAFETY),
     "tuning": (tuning_config.load, tuning_config.CONFIG_PATH),
 }
 SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,

@@ -132,3 +132,27 @@ def test_pareto_front():
     y = np.array([3.0, 2.0, 1.0, 2.5, 5.0])
     assert nondominated(x, y).tolist() == [4, 0, 1, 2]
     assert weight_sweep(x, y, [0.0, 1.0]) == [2, 4]
+
+
+def _batch_vg(n_bad, nan=False):
+    """Four patients, n_bad of them invalid (their penalty in the loss, no gradient)."""
+    def vg(u):
+        u = jnp.asarray(u)
+        per = (u[0] - 0.7) ** 2 + jnp.arange(4.0) * 0.01
+        scale = jnp.nan if nan else 1.0
+        loss = (jnp.mean(per) + 1000.0 * n_bad / 4) * scale
+        return (loss, dict(n_diverged=jnp.asarray(float(n_bad)), n_invalid=jnp.asarray(float(n_bad)),
+                           loss_per_patient=per)), jnp.array([2 * (u[0] - 0.7)]) * scale
+    return vg
+
+
+def test_a_diverged_patient_in_a_batch_does_not_stall_the_tuner():
+    res = tune(_batch_vg(1), SPEC, np.array([0.2]), dict(CFG, max_iters=40), progress=False)
+    assert res.best_u[0] > 0.5 and res.state.n_backoffs == 0
+
+
+@pytest.mark.parametrize("n_bad, nan", [(4, False), (0, True)], ids=["all diverged", "NaN everywhere"])
+def test_no_valid_iteration_is_an_error_not_the_start_point(n_bad, nan):
+    from tuning.tuner import TunerFailed
+    with pytest.raises(TunerFailed, match="start point is not a result"):
+        tune(_batch_vg(n_bad, nan), SPEC, np.array([0.2]), dict(CFG, max_iters=40), progress=False)

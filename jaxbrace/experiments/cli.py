@@ -24,6 +24,8 @@ COMMANDS = {
     "tune": ("gain tuning, Monte Carlo, sweeps, landscape, Pareto (a JOB of tuning/)", "OUT/tuning/",
              True, True),
     "bench": ("benchmark of the closed-loop rollout against its peers", "OUT/bench/", True, False),
+    "reliability": ("probes of inputs, status, safety monitor, faults, tuning and kill-and-resume",
+                    "OUT/reliability.md, OUT/reliability/", True, False),
 }
 
 
@@ -129,6 +131,11 @@ def run(args) -> int:
         from .bench import run_bench
 
         run_bench(args.out, quick=args.quick, devices=args.devices, log=_log)
+    elif args.command == "reliability":
+        from .reliability import run_reliability
+
+        run_reliability(args.out, quick=args.quick, log=_log,
+                        argv=[f"--out {args.out}"] + (["--quick"] if args.quick else []))
     elif args.command == "tune":
         from tuning.cli import run_jobs
 
