@@ -97,7 +97,9 @@ class _Reader:
         self.used.add(key)
         if key not in self.table:
             if default is None:
-                self.fail(key, f"missing (expected an array of shape {shape})")
+                close = difflib.get_close_matches(key, [k for k in self.table if k not in self.used], n=1)
+                hint = f"; is {close[0]!r} a misspelling of it?" if close else ""
+                self.fail(key, f"missing (expected an array of shape {shape}){hint}")
             value = default
         else:
             value = self.table[key]

@@ -17,12 +17,19 @@ evaluating them again.
 Order of one control period k (zero-order hold of the actuator forces over dt):
  1. the plant's truth at step k: q, qd and the interaction wrench (for the analytic torso
     with the mean acceleration of the previous period, what a sampled force sensor sees);
- 2. sensors -> measurement; 3. controller -> tau; 4. plant step; status bookkeeping.
+ 2. sensors -> measurement (then the injected sensor faults, `params.faults`);
+ 3. controller -> Command (then the safety monitor, `params.safety`, and the injected
+    actuator faults) -> tau; 4. plant step; status bookkeeping.
+With `params.safety` and `params.faults` None (the default) steps 2-3 are exactly the
+sensors and the controller: the results are those of the loop before either existed.
 
 Status per trajectory: STATUS_OK, STATUS_LIMIT (an actuator force or stroke limit was
 exceeded at some step; the run continues) or STATUS_DIVERGED (non-finite or absurd
 state; the state is frozen from then on, so one bad sample never spreads NaN through a
-batch).
+batch). Beside it, per step, the FLAG_* bits of `_types.py` (`Trajectory.flags`): force,
+stroke, pad pressure (the plant's, over `max_pressure_kpa(params)`), diverged, the RLS
+covariance at its bound, and what the safety monitor saw and did; `compute_metrics`
+folds them into `Metrics.status_flags` with its own checks.
 """
 
 from functools import partial

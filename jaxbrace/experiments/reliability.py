@@ -309,7 +309,9 @@ def api_cases(pr: Prober):
         ("API", "zero move (infinite % error)", expect_flag(set1._replace(reference=jb.make_reference(jnp.zeros(18), 2.0)), need=jb.FLAG_NONFINITE_METRIC)),
         ("API", "desired stiffness 0 (NaN impedance error)", expect_flag(set1._replace(controller=set1.controller._replace(desired_stiffness=jnp.zeros(3))), need=jb.FLAG_NONFINITE_METRIC)),
         ("API", "NaN gain k1", expect_flag(set1._replace(controller=set1.controller._replace(k1=jnp.full(3, jnp.nan))))),
-        ("API", "torso 50x stiffer (pressure over 112 kPa)", expect_flag(set1._replace(torso=set1.torso._replace(stiffness=set1.torso.stiffness * 50)), need=jb.FLAG_PRESSURE_LIMIT)),
+        ("API", "torso 50x stiffer, 0.2 s move (pressure over 112 kPa)", expect_flag(set1._replace(
+            torso=set1.torso._replace(stiffness=set1.torso.stiffness * 50),
+            reference=jb.make_reference(set1.reference.displacement, 0.2)), need=jb.FLAG_PRESSURE_LIMIT)),
         ("API", "dt = 0.05 s (unstable step)", expect_flag(set1, setup.scenario._replace(n_steps=100, dt=0.05), need=jb.FLAG_DIVERGED)),
         ("API", "reference displacement of shape (6, 3)", lambda: metrics(set1._replace(reference=set1.reference._replace(displacement=jnp.zeros((6, 3)))))),
         ("API", "n_steps = 0", lambda: metrics(set1, sc0._replace(n_steps=0))),
@@ -418,7 +420,7 @@ def tuner_cases(pr: Prober):
 
     def mc_nan_patient():
         n = 5
-        m = jb.Metrics(*[np.ones((n, 3)) for _ in range(14)], np.ones(n), np.ones(n), np.zeros(n, int), np.zeros(n, int))
+        m = jb.Metrics(*[np.ones((n, 3)) for _ in range(13)], np.ones(n), np.ones(n), np.zeros(n, int), np.zeros(n, int))
         m = m._replace(position_mpe=m.position_mpe.copy())
         m.position_mpe[2] = np.inf
         m = m._replace(status_flags=np.array([0, 0, jb.FLAG_NONFINITE_METRIC, 0, jb.FLAG_DIVERGED]),
@@ -530,34 +532,46 @@ def mutation_cases(pr: Prober, per_file: int, n_cli: int):
         @st.composite
         def mutated(draw, base=base):
             data = json.loads(json.dumps(base))
+            edits = []
             for _ in range(draw(st.integers(1, 2))):
                 section = draw(st.sampled_from(sorted(data)))
                 table = data[section]
                 kind = draw(st.sampled_from(["scale", "replace", "replace", "drop", "add", "section"]))
                 if kind == "section":
-                    data[draw(st.sampled_from(["extra", section + "s"]))] = {"k": draw(scalars)}
+                    new = draw(st.sampled_from(["extra", section + "s"]))
+                    data[new] = {"k": draw(scalars)}
+                    edits.append(f"add section [{new}]")
                 elif kind == "add" or not table:
-                    table[draw(st.sampled_from(["colour", "mass", "k1 ", "seed2"]))] = draw(values)
+                    key = draw(st.sampled_from(["colour", "mass", "k1 ", "seed2"]))
+                    table[key] = draw(values)
+                    edits.append(f"add [{section}].{key} = {_toml_value(table[key])[:40]}")
                 elif kind == "drop":
-                    del table[draw(st.sampled_from(sorted(table)))]
+                    key = draw(st.sampled_from(sorted(table)))
+                    del table[key]
+                    edits.append(f"drop [{section}].{key}")
                 elif kind == "scale":  # a units slip: x 1e-3, 1e3, -1, 0
                     key = draw(st.sampled_from(sorted(table)))
                     f = draw(st.sampled_from([1e-3, 1e3, -1.0, 0.0, 10.0]))
                     try:
                         table[key] = (np.asarray(table[key], float) * f).tolist()
+                        edits.append(f"[{section}].{key} x {f:g}")
                     except (TypeError, ValueError):
                         table[key] = draw(values)
+                        edits.append(f"[{section}].{key} = {_toml_value(table[key])[:40]}")
                 else:
-                    table[draw(st.sampled_from(sorted(table)))] = draw(values)
-            return data
+                    key = draw(st.sampled_from(sorted(table)))
+                    table[key] = draw(values)
+                    edits.append(f"[{section}].{key} = {_toml_value(table[key])[:40]}")
+            return data, "; ".join(edits)
 
         def make_check(name):
             @s
             @given(mutated())
-            def check(data):
+            def check(mutation):
+                data, what = mutation
                 text = dump_toml(data)
                 k = sum(p.cls == "mutation" and p.name.startswith(name + ".toml") for p in pr.probes) + 1
-                pr.run("mutation", f"{name}.toml #{k}", lambda: pr.load_and_run(pr.folder({name: text})))
+                pr.run("mutation", f"{name}.toml #{k}: {what}", lambda: pr.load_and_run(pr.folder({name: text})))
             return check
 
         make_check(name)()
@@ -604,6 +618,7 @@ def fault_table():
         "force sensor stuck": nf._replace(wrench_stuck_onset=t0),
         "force sensor biased +80 N (x)": nf._replace(wrench_bias_onset=t0, wrench_bias=jnp.zeros(18).at[x].set(80.0)),
         "force sensor biased -30 N (x)": nf._replace(wrench_bias_onset=t0, wrench_bias=jnp.zeros(18).at[x].set(-30.0)),
+        "force sensor biased +15 N (x, under the jump check)": nf._replace(wrench_bias_onset=t0, wrench_bias=jnp.zeros(18).at[x].set(15.0)),
         "actuator 1 failed (zero force)": nf._replace(actuator_onset=t0, actuator_mask=one),
         "actuator 1 stuck": nf._replace(actuator_onset=t0, actuator_mask=one, actuator_stuck=jnp.asarray(1.0)),
         "latency spike 50 ms": nf._replace(latency_onset=t0, latency_duration=jnp.asarray(0.05)),
@@ -634,22 +649,23 @@ def fault_table():
 
 
 def fault_probes(pr: Prober, rows):
+    """A fault run is silent-wrong if the true pressure passed the limit unflagged (or, with no
+    fault, if the monitor stopped); flagged if the monitor stopped or a flag says what is wrong;
+    behaved if nothing was needed (the pressure stayed under the limit, nothing flagged)."""
     limit = jb.DEFAULT_MAX_PRESSURE_KPA
     for r in rows:
         over = r["peak_true_pressure_kpa"] > limit
-        if r["fault"] == "none":
-            outcome = "behaved" if r["stop_s"] is None and not over else "silent-wrong"
-        elif over and "pressure limit" not in r["flags"]:
+        if over and "pressure limit" not in r["flags"]:
             outcome = "silent-wrong"
-        elif r["stop_s"] is not None or r["status"] != "ok" or r["flags"]:
-            outcome = "flagged by status" if r["stop_s"] is not None or r["monitor"] == "off" else "behaved"
+        elif r["fault"] == "none":
+            outcome = "behaved" if r["stop_s"] is None else "silent-wrong"
+        elif r["stop_s"] is not None or r["flags"]:
+            outcome = "flagged by status"
         else:
             outcome = "behaved"
-        if r["monitor"] == "off" and not over:
-            outcome = "behaved" if r["fault"] != "none" or outcome == "behaved" else outcome
         pr.record("fault", f"{r['fault']}, monitor {r['monitor']}", outcome,
                   f"stop {r['stop_s']} s ({r['cause'] or '-'}), peak true pressure {r['peak_true_pressure_kpa']} kPa, "
-                  f"status {r['status']}")
+                  f"status {r['status']}, flags {r['flags'] or '-'}")
 
 
 # --- 4. kill and resume ---------------------------------------------------------------------
@@ -729,7 +745,9 @@ def render(probes, faults, kill, seconds, argv) -> str:
          "`jaxbrace/experiments/reliability.py`; outcomes as defined there: a *clean error* is one line "
          "naming file, field and rule (or the argparse usage error); *flagged by status* means it ran and "
          "the status, a status flag (`jb.flag_names`) or a ConfigWarning says what is wrong; *silent-wrong* a "
-         "wrong, NaN or infinite answer that nothing flags.", "",
+         "wrong, NaN or infinite answer that nothing flags. For a hypothesis mutation *behaved* means it loaded "
+         "and a short run gave finite numbers with status ok and no flag: a mutated value inside the plausible "
+         "ranges (e.g. a ring mass x 10) cannot be judged wrong by a probe.", "",
          "## Counts", ""]
     L += _table(["outcome", "probes"], [[o, counts[o]] for o in OUTCOMES])
     L += ["", "Per class:", ""]
