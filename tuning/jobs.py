@@ -24,7 +24,7 @@ from . import baselines, landscape, monte_carlo, pareto, report, sweeps
 from . import config as C
 from . import objective as O
 from . import params as P
-from .tuner import tune
+from .tuner import load_checkpoint, tune
 
 JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "report")
 # What --quick changes (a smoke run of every job in a few minutes; numbers not for reports).
@@ -147,18 +147,21 @@ def job_tune(ctx: Context, resume=False):
     cfg, base, spec = ctx.cfg, ctx.base, ctx.spec
     tc = cfg["tuner"]
     u0 = P.to_unit(spec, P.get(spec, P.with_gain_set(base.controller, ctx.gain_sets["set1"])))
+    ck = ctx.out / "checkpoints" / "tune_nominal.pkl"
+    fp = fingerprint(cfg, ctx.base, "tune")
+    if resume and ck.exists():  # refuse a foreign checkpoint before minutes of compiling
+        load_checkpoint(str(ck), fp)
     f = O.make_objective(base, ctx.scenario("npic"), spec, cfg)
     vg = O.value_and_grad(f, tc.get("grad_mode", "rev"))
     t = time.perf_counter()
     (l0, _), _ = vg(u0)
     compile_grad = time.perf_counter() - t
     log(f"gradient ({tc.get('grad_mode', 'rev')}) compiled in {compile_grad:.1f} s; start loss {float(l0):.4f}")
-    ck = ctx.out / "checkpoints" / "tune_nominal.pkl"
     ck.parent.mkdir(exist_ok=True)
     if ck.exists() and not resume:
         ck.unlink()
     res = tune(vg, spec, np.asarray(u0), tc, log_path=ctx.out / "tune_gradient.csv", checkpoint=str(ck),
-               fingerprint=fingerprint(cfg, ctx.base, "tune"))
+               fingerprint=fp)
     log(f"gradient: best loss {res.best_loss:.4f} after {len(res.history)} iterations, "
          f"{res.state.elapsed_s:.1f} s")
     # CMA-ES on the same loss with a budget in rollouts (reproducible; compile excluded for both)

@@ -65,7 +65,7 @@ def _optimizer(cfg):
         learning_rate=float(cfg["learning_rate"]))
 
 
-def _load_checkpoint(path, fingerprint):
+def load_checkpoint(path, fingerprint):
     """The saved dict, or None if the file is unreadable (then it is set aside, not used)."""
     try:
         with open(path, "rb") as f:
@@ -99,7 +99,7 @@ def tune(vg, spec: P.Spec, u0, cfg: dict, log_path=None, checkpoint=None, progre
     max_iters = int(cfg["max_iters"])
     u0 = np.clip(np.asarray(u0, float), 0.0, 1.0)
     history = []
-    saved = _load_checkpoint(checkpoint, fingerprint) if checkpoint and os.path.exists(checkpoint) else None
+    saved = load_checkpoint(checkpoint, fingerprint) if checkpoint and os.path.exists(checkpoint) else None
     if saved is not None:
         state, history = saved["state"], saved["history"]
     else:

@@ -718,13 +718,18 @@ def kill_and_resume(pr: Prober, root: Path):
         A, B, C = summ("a"), summ("b"), summ("c")
         res.update(resumed_equals_uninterrupted=strip(A) == strip(B), rerun_bit_for_bit=strip(A) == strip(C),
                    gains=A["gradient"]["gains"], loss=A["gradient"]["loss"])
+    last = lambda r: (r.stderr.strip().splitlines() or [f"exit {r.returncode}"])[-1]
+    failed = [r for r in (a, b, c) if r.returncode != 0]
+    why = f"; a run failed (exit {failed[0].returncode}): {last(failed[0])}" if failed else ""
+    bad = lambda r: "incidental traceback" if "Traceback" in r.stderr else "clean error"
     pr.record("kill", "SIGKILL of `tune tune` after 2 iterations, then --resume",
               "behaved" if ok_rc and killed and res.get("resumed_equals_uninterrupted") else
-              "silent-wrong" if ok_rc else "incidental traceback",
-              f"killed at iteration {killed}; resumed result {'==' if res.get('resumed_equals_uninterrupted') else '!='} uninterrupted")
+              "silent-wrong" if ok_rc else bad(failed[0]),
+              f"killed at iteration {killed}; resumed result {'==' if res.get('resumed_equals_uninterrupted') else '!='} "
+              f"uninterrupted{why}")
     pr.record("kill", "rerun of a finished `tune tune` (same config and seed)",
-              "behaved" if res.get("rerun_bit_for_bit") else "silent-wrong" if ok_rc else "incidental traceback",
-              "summary identical except run times" if res.get("rerun_bit_for_bit") else "differs")
+              "behaved" if res.get("rerun_bit_for_bit") else "silent-wrong" if ok_rc else bad(failed[0]),
+              ("summary identical except run times" if res.get("rerun_bit_for_bit") else "differs") + why)
     pr.record("kill", "--resume under another tuning.toml", "clean error" if d.returncode == 2 and "Traceback" not in d.stderr
               else "incidental traceback", d.stderr.strip().splitlines()[-1] if d.stderr.strip() else f"exit {d.returncode}")
     return res
