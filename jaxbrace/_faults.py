@@ -41,6 +41,8 @@ class Faults(NamedTuple):
 
 
 class FaultState(NamedTuple):
+    """The values the faults hold (stuck readings and forces, the frozen measurement)."""
+
     wrench_held: jnp.ndarray  # (18,) last wrench reading before the stuck onset
     tau_held: jnp.ndarray  # (18,) last actuator force before the actuator onset
     frozen: Signals  # last measurement before the latency spike
@@ -56,6 +58,7 @@ def no_faults() -> Faults:
 
 
 def fault_init(measurement0: Signals) -> FaultState:
+    """The faults' state before period 0, from the first measurement."""
     return FaultState(wrench_held=measurement0.wrench, tau_held=jnp.zeros(18), frozen=measurement0)
 
 

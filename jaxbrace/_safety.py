@@ -69,6 +69,8 @@ class SafetyParams(NamedTuple):
 
 
 class SafetyState(NamedTuple):
+    """What the monitor remembers between periods (init/update pattern)."""
+
     stopped: jnp.ndarray  # () bool, latched
     stop_time: jnp.ndarray  # () s (inf before a stop)
     stop_pose: jnp.ndarray  # (18,) measured pose at the stop
@@ -96,6 +98,7 @@ def default_safety(brace: Brace, reference=None, *, max_pressure_kpa=DEFAULT_MAX
 
 
 def safety_init(measurement0: Signals) -> SafetyState:
+    """The monitor's state before period 0, from the first measurement (not stopped)."""
     return SafetyState(stopped=jnp.asarray(False), stop_time=jnp.asarray(jnp.inf),
                        stop_pose=measurement0.q, last_force=measurement0.wrench[jnp.asarray(X_INDICES)],
                        stale_count=jnp.asarray(0.0), cause=jnp.asarray(0))
