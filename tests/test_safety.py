@@ -49,9 +49,20 @@ def runs(setup):
     flt = stack([c[1] for c in cases.values()])
     fn = jax.jit(jax.vmap(lambda s, f: jb.simulate(p._replace(safety=s, faults=f), sc), (0, 0)))
     traj, m = jax.device_get(fn(saf, flt))
-    bare_traj, bare_m = jax.device_get(jb.simulate(p, sc))
     return {name: (jax.tree.map(lambda a: a[i], traj), jax.tree.map(lambda a: a[i], m))
-            for i, name in enumerate(cases)}, (bare_traj, bare_m)
+            for i, name in enumerate(cases)}, None
+
+
+@pytest.mark.slow
+def test_monitor_without_trigger_changes_nothing(setup, runs):
+    p, sc = setup
+    bare, bare_m = jax.device_get(jb.simulate(p, sc))
+    cases = runs[0]
+    for name in ("none", "report only, 20 kPa"):  # vmapped vs not: equal to round-off
+        traj, m = cases[name]
+        np.testing.assert_allclose(traj.x, bare.x, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(traj.force, bare.force, rtol=1e-9, atol=1e-12)
+        assert int(m.status) == int(bare_m.status) == jb.STATUS_OK
 
 
 def _first(traj, flag):
@@ -59,13 +70,11 @@ def _first(traj, flag):
     return hit[0] * 1e-3 if hit.size else None
 
 
-def test_monitor_without_trigger_changes_nothing(runs):
-    cases, (bare, bare_m) = runs
-    for name in ("none", "report only, 20 kPa"):  # vmapped vs not: equal to round-off
-        traj, m = cases[name]
-        np.testing.assert_allclose(traj.x, bare.x, rtol=1e-9, atol=1e-15)
-        np.testing.assert_allclose(traj.force, bare.force, rtol=1e-9, atol=1e-12)
-        assert int(m.status) == int(bare_m.status) == jb.STATUS_OK
+def test_monitor_without_trigger_stops_nothing(runs):
+    cases = runs[0]
+    none, report = cases["none"][0], cases["report only, 20 kPa"][0]
+    np.testing.assert_array_equal(none.x, report.x)  # reporting changes no force
+    assert int(cases["none"][1].status) == jb.STATUS_OK
     assert not cases["none"][1].status_flags & jb.FLAG_SAFETY_STOP
     # a lower limit with the monitor off: flagged, not acted on, status unchanged
     assert cases["report only, 20 kPa"][1].status_flags & jb.FLAG_PRESSURE_LIMIT
