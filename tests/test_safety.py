@@ -158,3 +158,21 @@ def test_safety_config_validated(tmp_path):
     on.write_text("[monitor]\nenabled = true\nmax_tracking_error_mm = 5\n")
     s = jb.load_safety(on)
     assert float(s.monitor) == 1.0 and float(s.max_tracking_error) == pytest.approx(0.005)
+
+
+@pytest.mark.slow
+def test_run_closed_loop_runs_the_same_monitor_and_faults(setup):
+    """The monitor and faults of `simulate` around an external plant (the JAX plant, period
+    by period): the same stop, the same records to round-off."""
+    p, sc = setup
+    n = 500
+    saf = jb.default_safety(p.brace, p.reference)
+    flt = jb.no_faults()._replace(wrench_dropout_onset=jnp.asarray(0.3))
+    q = p._replace(safety=saf, faults=flt)
+    traj, _ = jb.simulate(q, sc._replace(n_steps=n))
+    plant = jb.JaxPlant(p.brace, p.torso, sc.dt, sc.integrator, q0=p.reference.initial_offset)
+    run = jb.run_closed_loop(plant, jb.make_controller(q, sc), n, p.sensors, sc.sensors, p.seed,
+                             safety=saf, faults=flt)
+    np.testing.assert_array_equal(np.asarray(run.trajectory.flags), np.asarray(traj.flags))
+    np.testing.assert_allclose(np.asarray(run.trajectory.x), np.asarray(traj.x), rtol=1e-9, atol=1e-12)
+    assert _first(run.trajectory, jb.FLAG_SAFETY_STOP) is not None
