@@ -83,3 +83,22 @@ def test_batch_with_a_diverging_patient_keeps_statistics_finite(setup):
     traj = jb.simulate_trajectory(one, sc)
     ref = losses.total(losses.loss_terms(traj, one, sc, cfg["limits"]["pressure_kpa"]), cfg["loss"])
     np.testing.assert_allclose(loss[0], float(ref), rtol=1e-10)
+
+
+@pytest.mark.slow
+def test_robust_objective_marks_a_diverged_patient_and_drops_its_gradient(setup):
+    """make_objective over 4 patients, one diverging: aux counts it (n_diverged, n_invalid,
+    flags), the loss keeps its penalty, and the gradient is that of the other three."""
+    cfg, base, spec = setup
+    sc = C.scenario(cfg, "npic", n_steps=300)
+    torsos = monte_carlo.sample_torsos(base.torso, 4, cfg)
+    bad = torsos._replace(stiffness=torsos.stiffness.at[2, :, 0].set(-1e5))
+    u0 = P.to_unit(spec, P.get(spec, base.controller))
+    (loss, aux), g = O.value_and_grad(O.make_objective(base, sc, spec, cfg, torsos=bad))(u0)
+    assert float(aux["n_diverged"]) == 1 and float(aux["n_invalid"]) == 1
+    assert int(aux["flags"]) & jb.FLAG_DIVERGED
+    assert np.all(np.isfinite(np.asarray(g)))
+    good = jax.tree.map(lambda a: a[np.array([0, 1, 3])], bad)
+    (_, _), g3 = O.value_and_grad(O.make_objective(base, sc, spec, cfg, torsos=good))(u0)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(g3) * 3 / 4, rtol=1e-9, atol=1e-12)
+    assert float(loss) > cfg["loss"]["divergence"] / 4  # the penalty is in the value
