@@ -25,6 +25,10 @@ asks for (its `Command`), never the plant. Each period it
 
 With `monitor` = 0 it only reports (the flags of 1 and 2), and changes no force.
 
+The frozen-reading rule needs `stale_periods` above the longest stretch a healthy sensor
+reads bit-identical values: with a quantised force sensor (quantum >= 0.05 N) the
+default 25 periods false-trip (docs/api/safety.md).
+
 `SimParams.safety = None` (the default) is no monitor at all (the code path is absent, the
 results are those of the loop without it); `default_safety(brace, reference)` gives the
 monitor with the brace's limits.
