@@ -76,6 +76,7 @@ nav:
       - mc: commands/mc.md
       - sweep: commands/sweep.md
       - scaling: commands/scaling.md
+      - reliability: commands/reliability.md
   - API reference:
       - Overview: api/index.md
       - Configs and types: api/configs.md
@@ -83,6 +84,7 @@ nav:
       - Control and estimation: api/control.md
       - Closed loop and metrics: api/simulate.md
       - Sensors and plants: api/sensors.md
+      - Status, safety and faults: api/safety.md
       - Devices and linear algebra: api/devices.md
       - The MuJoCo twin: api/twin.md
       - tuning: api/tuning.md

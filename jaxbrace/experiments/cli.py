@@ -30,6 +30,8 @@ COMMANDS = {
               "OUT/sweep/NAME/", True, False),
     "scaling": ("strong and weak scaling of `jaxbrace mc` over devices and processes; one big streamed job",
                 "OUT/bench/scaling.json, OUT/bench/scaling.png", True, False),
+    "reliability": ("probes of inputs, status, safety monitor, faults, tuning and kill-and-resume",
+                    "OUT/reliability.md, OUT/reliability/", True, False),
 }
 STREAMED = ("mc", "sweep")  # the commands that join a multi-process job
 
@@ -206,6 +208,11 @@ def run(args) -> int:
         from .bench import run_bench
 
         run_bench(args.out, quick=args.quick, devices=args.devices, log=_log)
+    elif args.command == "reliability":
+        from .reliability import run_reliability
+
+        run_reliability(args.out, quick=args.quick, log=_log,
+                        argv=[f"--out {args.out}"] + (["--quick"] if args.quick else []))
     elif args.command == "tune":
         from tuning.cli import run_jobs
 
