@@ -13,6 +13,13 @@ COORDS = (np.array([-1.0, -0.3, 0.4, 1.0]), np.array([0.0, 0.2, 0.55, 1.0]), np.
 
 
 @pytest.fixture(scope="module")
+def ring_pads():
+    """Pad layout inputs from the brace config (loaded once: the first load compiles)."""
+    brace = jb.load_config()
+    return brace, [float(brace.ring_origins[k][1]) for k in range(3)]
+
+
+@pytest.fixture(scope="module")
 def tiny():
     pts, tets = fs.structured_torso_mesh(SHAPE, *COORDS)
     return pts, tets, fs.stiffness_matrix(pts, tets).toarray()
@@ -71,20 +78,20 @@ def test_uniform_coordinates_give_fe_torso_mesh():
     assert np.array_equal(pts, ref_pts) and np.array_equal(tets, ref_tets)
 
 
-def test_graded_mesh_is_conforming_with_positive_volumes_and_node_planes():
-    brace = jb.load_config()
-    ring_y = [float(brace.ring_origins[k][1]) for k in range(3)]
+def test_graded_mesh_is_conforming_with_positive_volumes_and_node_planes(ring_pads):
+    _, ring_y = ring_pads
     pads = fs.ellipse_pads(SHAPE, ring_y, fe.FEParams().pad_angles_deg)
-    pts, tets, (ux, yh, uz) = fs.graded_torso_mesh(SHAPE, pads, h_fine=0.02, h_coarse=0.06)
+    pts, tets, (ux, yh, uz) = fs.graded_torso_mesh(SHAPE, pads, h_fine=0.025, h_coarse=0.08)
     assert np.all(fs.signed_volumes(pts, tets) > 0)
     # Conforming: every face is shared by two tetrahedra or lies on the surface, and the
     # surface is closed (each of its edges in exactly two surface triangles).
     faces = np.sort(np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]]), axis=1)
-    _, count = np.unique(faces, axis=0, return_counts=True)
+    n = len(pts)
+    _, count = np.unique((faces[:, 0].astype(np.int64) * n + faces[:, 1]) * n + faces[:, 2], return_counts=True)
     assert set(count) == {1, 2}
     tri = fs.surface_triangles(tets, pts)
     edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
-    assert set(np.unique(edges, axis=0, return_counts=True)[1]) == {2}
+    assert set(np.unique(edges[:, 0].astype(np.int64) * n + edges[:, 1], return_counts=True)[1]) == {2}
     # Local refinement: finer under the pads than elsewhere; node planes where promised.
     dy = np.diff(yh) * SHAPE.height
     near = np.abs(0.5 * (yh[1:] + yh[:-1]) * SHAPE.height - ring_y[0]) < 0.015
@@ -94,8 +101,8 @@ def test_graded_mesh_is_conforming_with_positive_volumes_and_node_planes():
 
 
 @pytest.fixture(scope="module")
-def coarse_model():
-    brace = jb.load_config()
+def coarse_model(ring_pads):
+    brace, _ = ring_pads
     shape, params = fe.TorsoShape(n_cross=3, n_height=6), fe.FEParams()
     pts, tets = fe.torso_mesh(shape)
     pads = fs.pads_from_layout(fe.pad_layout(brace, shape, params), params.pad_thickness, params.pad_clearance)
@@ -113,11 +120,11 @@ def test_pad_force_is_linear_in_the_move_and_exact_in_young(coarse_model):
     """The contact set does not change with the size of the move (small strain), so the
     pad forces are proportional to it, and to E; the torso pushed along -x resists."""
     shape, pts, tets, pads = coarse_model
-    model = fs.static_torso(pts, tets, pads, shape.pinned_height)
+    model = fs.static_torso(pts, tets, pads, shape.pinned_height, resolution=2e-3)
     f12, res = _ring_b_force(model, -12e-3)
     f3, _ = _ring_b_force(model, -3e-3)
     np.testing.assert_allclose(f3, f12 / 4, rtol=1e-9, atol=1e-12)
-    stiff = fs.static_torso(pts, tets, pads, shape.pinned_height, young=3 * fe.YOUNG)
+    stiff = fs.static_torso(pts, tets, pads, shape.pinned_height, young=3 * fe.YOUNG, resolution=2e-3)
     np.testing.assert_allclose(_ring_b_force(stiff, -12e-3)[0], 3 * f12, rtol=1e-8, atol=1e-12)
     fx = f12[:, 0].reshape(3, 6).sum(axis=1)
     assert fx[0] < 0 and fx[0] / -12e-3 > 300  # N/m
@@ -129,8 +136,8 @@ def test_pad_force_is_linear_in_the_move_and_exact_in_young(coarse_model):
 
 def test_bonded_pads_are_stiffer_than_frictionless(coarse_model):
     shape, pts, tets, pads = coarse_model
-    free = fs.static_torso(pts, tets, pads, shape.pinned_height)
-    bonded = fs.static_torso(pts, tets, pads, shape.pinned_height, tangential="bonded")
+    free = fs.static_torso(pts, tets, pads, shape.pinned_height, resolution=2e-3)
+    bonded = fs.static_torso(pts, tets, pads, shape.pinned_height, tangential="bonded", resolution=2e-3)
     assert _ring_b_force(bonded, -12e-3)[0][:6, 0].sum() < _ring_b_force(free, -12e-3)[0][:6, 0].sum() < 0
     with pytest.raises(ValueError, match="tangential"):
         fs.static_torso(pts, tets, pads, shape.pinned_height, tangential="glued")

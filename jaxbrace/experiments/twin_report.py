@@ -23,6 +23,7 @@ from .paper import (
     IN_VIVO_STIFFNESS,
     LEVELS,
     LITERATURE_PRESSURE_RANGE_KPA,
+    TABLE3_FE_STIFFNESS,
 )
 
 
@@ -123,6 +124,88 @@ def read_convergence(path):
             if k != "mesh":
                 r[k] = float(v)
     return rows or None
+
+
+def read_static_convergence(path):
+    """Rows of fe_static_convergence.csv (`python -m jaxbrace.experiments.fe_static_convergence`), or None."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in r.items():
+            if k not in ("sequence", "mesh"):
+                r[k] = float(v)
+    return rows or None
+
+
+def _static_convergence_text(rows, conv):
+    """Section 3.1's static-FE part: the sequences, the verdict per sequence computed from
+    the last two levels, the converged stiffness with its uncertainty, the flat-punch bound,
+    and the E that matches the paper (k is proportional to E in the linear model)."""
+    if rows is None:
+        return ("Static FE: not in this run (`python -m jaxbrace.experiments.fe_static_convergence --out results` "
+                "writes `fe_static_convergence.csv`).\n")
+    names = ("T11", "T7", "T4")
+    cols = ["sequence", "mesh", "n_vertices", "n_tets", "k_T11", "k_T7", "k_T4", "change_T11_pct", "change_T7_pct",
+            "change_T4_pct", "k_bonded_T11", "k_bonded_T7", "k_bonded_T4", "k_all_T11", "k_all_T7", "k_all_T4",
+            "runtime_s"]
+    verdicts, worst = {}, {}
+    for seq in ("uniform", "graded"):
+        rs = [r for r in rows if r["sequence"] == seq]
+        if len(rs) < 2:
+            continue
+        worst[seq] = max(abs(rs[-1][f"change_{n}_pct"]) for n in names)
+        verdicts[seq] = (rs[-2]["mesh"], rs[-1]["mesh"], worst[seq] < 5.0)
+    lines = []
+    for seq, (a, b, ok) in verdicts.items():
+        lines.append(f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
+                     f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
+    best = "graded" if "graded" in verdicts else next(iter(verdicts), None)
+    text = [_md_table(rows, cols), "",
+            "Static FE (`twin/fe_static.py`): the same torso, material, weightless body and pinning, as linear "
+            "elasticity on the same linear tetrahedra (scipy.sparse), each pad a rigid flat punch tied to the surface "
+            "over its 2 x 3 cm footprint (a penalty over a quadrature of the footprint), unilateral point by point "
+            "(a footprint point is in contact where the surface would penetrate the pad). k = x force of the ring's "
+            "pads / its x move, one ring at a time (the others held home), frictionless pads (tangential free); "
+            "k_bonded ties the tangential displacement too (no slip) on the same contact set; k_all moves every "
+            "ring. \"uniform\" is the MuJoCo study's own meshes, pads and pinning; \"graded\" is locally refined "
+            "(cells of h_fine over the pads and the surface under them, growing to h_coarse elsewhere; a node plane "
+            "at the pinned height). change = against the previous level of the same sequence.", ""]
+    text += lines
+    if conv is not None:
+        both = [(m, r) for m in conv for r in rows if r["sequence"] == "uniform" and r["mesh"] == m["mesh"]]
+        if both:
+            ratios = [r[f"k_{n}"] / m[f"k_static_{n}"] for m, r in both for n in names]
+            text += ["", f"On the same uniform meshes ({both[0][0]['mesh']} to {both[-1][0]['mesh']}) the static FE "
+                         f"gives {min(ratios):.2f} to {max(ratios):.2f} x the MuJoCo flex's static secant (one ring; "
+                         f"contact with a 2 mm flex radius and dynamics there, a tied punch here): the same trend, "
+                         f"not the same number."]
+    if best is not None:
+        last = [r for r in rows if r["sequence"] == best][-1]
+        k_conv = [last[f"k_{n}"] for n in names]
+        unc = [abs(last[f"change_{n}_pct"]) for n in names]
+        a_eq = np.sqrt(fe.PAD_AREA / np.pi)
+        k_pad = 2 * a_eq * fe.YOUNG / (1 - fe.POISSON**2)
+        paper = [TABLE3_FE_STIFFNESS[k][0] for k in range(3)]
+        e_paper = [fe.YOUNG * p / k / 1e3 for p, k in zip(paper, k_conv)]
+        e_bonded = [fe.YOUNG * p / last[f"k_bonded_{n}"] / 1e3 for p, n in zip(paper, names)]
+        e_invivo = [fe.YOUNG * IN_VIVO_STIFFNESS[0] / k / 1e3 for k in k_conv]
+        status = "converged" if verdicts[best][2] else "finest, not converged"
+        text += ["", f"One-ring stiffness ({best} {last['mesh']}, {status}), frictionless: "
+                     + ", ".join(f"{n} {k:.0f} +/- {u:.1f} %" for n, k, u in zip(names, k_conv, unc))
+                     + f" N/m (the uncertainty is the last level's change); bonded "
+                     + ", ".join(f"{last[f'k_bonded_{n}']:.0f}" for n in names)
+                     + f" N/m. Flat-punch bound 2aE/(1 - nu^2) = {k_pad:.0f} N/m per pad (a = {1e3 * a_eq:.1f} mm), "
+                     f"{3 * k_pad:.0f} N/m for the three pressing pads of a ring on a half-space: the ring's stiffness "
+                     f"is {min(k_conv) / (3 * k_pad):.2f} to {max(k_conv) / (3 * k_pad):.2f} x that (the free column "
+                     f"bends and shears in series with the pads). k is exactly proportional to E in the linear model, "
+                     f"so the paper's Table 3 values need E = " + ", ".join(f"{e:.0f}" for e in e_paper)
+                     + " kPa (T11, T7, T4; bonded pads: " + ", ".join(f"{e:.0f}" for e in e_bonded)
+                     + f" kPa) and the in-vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m needs "
+                     + ", ".join(f"{e:.0f}" for e in e_invivo) + " kPa, instead of the paper's 10 kPa."]
+    text += ["", "![static FE convergence](fe_static_convergence.png)", ""]
+    return "\n".join(text)
 
 
 def _cross_check_text(cc, facts):
@@ -244,8 +327,8 @@ def _convergence_text(conv):
             "change_T4_pct", "k_static_T11", "k_static_T7", "k_static_T4", "runtime_s"]
     return f"""{_md_table(rows, cols)}
 
-One ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes (uniform
-refinement; local refinement under the pads was not done). Largest change of a ring's
+MuJoCo flex: one ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes
+(uniform refinement; the static FE below refines locally). Largest change of a ring's
 stiffness between the last two levels ({conv[-2]['mesh'] if len(conv) > 1 else '-'} -> {last['mesh']}): {worst:.1f} %, {verdict}.
 The stiffness falls with every refinement (linear tetrahedra lock: a coarse mesh is too
 stiff); at the finest level a surface facet is about {facet_w:.1f} x {facet_h:.1f} cm (perimeter / 4n x
@@ -255,7 +338,7 @@ finest level costs minutes per run on 2 cores.
 """
 
 
-def _fe_text(fer, conv):
+def _fe_text(fer, conv, static_conv=None):
     meta = fer["meta"]
     sh, pa = meta["shape"], meta["params"]
     t3, pr, t4, sens = fer["t3"], fer["pressure"], fer["t4"], fer["sensitivity"]
@@ -324,6 +407,10 @@ scenario; "one ring" moves one ring while the other two hold home. FE part of th
 
 {_convergence_text(conv)}
 {factor_text}
+
+#### 3.1b Static linear FE: local refinement under the pads
+
+{_static_convergence_text(static_conv, conv)}
 
 ### 3.2 Table 3 analogue (N/m, this run's mesh)
 
@@ -435,7 +522,7 @@ move).
 """
 
 
-def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick):
+def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick, static_conv=None):
     text = f"""# MuJoCo / MJX twin of the brace
 
 Regenerate with `jaxbrace twin --out results{' --quick' if quick else ''}` ({wall:.0f} s on this machine, CPU-only JAX).
@@ -444,7 +531,7 @@ Code: `jaxbrace/twin/` (models, rollouts), `jaxbrace/experiments/twin_checks.py`
 
 {_cross_check_text(cc, facts)}
 {_limb_text(lc, lf, gap_facts)}
-{_fe_text(fer, conv)}
+{_fe_text(fer, conv, static_conv)}
 ## 4. Throughput (CPU, this machine, one run)
 
 {_md_table(tp) if tp else "Not in a --quick run."}
@@ -494,7 +581,8 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
         tp = tc.throughput(brace, torso)
         write_csv(os.path.join(out_dir, "throughput.csv"), tp)
     wall = time.perf_counter() - t0
-    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick)
+    static_conv = read_static_convergence(os.path.join(out_dir, "fe_static_convergence.csv"))
+    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick, static_conv)
     log(f"wrote {out_dir}/ in {wall:.0f} s")
     return facts
 

@@ -246,8 +246,9 @@ def surface_triangles(tets, pts):
     """(F, 3) boundary faces of the mesh, ordered so that their normal points outward."""
     faces = np.concatenate([tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]])
     opposite = np.concatenate([tets[:, 0], tets[:, 1], tets[:, 2], tets[:, 3]])
-    key = np.sort(faces, axis=1)
-    _, first, count = np.unique(key, axis=0, return_index=True, return_counts=True)
+    key = np.sort(faces, axis=1).astype(np.int64)
+    n = int(tets.max()) + 1
+    _, first, count = np.unique((key[:, 0] * n + key[:, 1]) * n + key[:, 2], return_index=True, return_counts=True)
     sel = first[count == 1]
     tri, opp = faces[sel], opposite[sel]
     a, b, c = (pts[tri[:, r]] for r in range(3))
