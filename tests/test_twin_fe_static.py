@@ -141,3 +141,20 @@ def test_bonded_pads_are_stiffer_than_frictionless(coarse_model):
     assert _ring_b_force(bonded, -12e-3)[0][:6, 0].sum() < _ring_b_force(free, -12e-3)[0][:6, 0].sum() < 0
     with pytest.raises(ValueError, match="tangential"):
         fs.static_torso(pts, tets, pads, shape.pinned_height, tangential="glued")
+
+
+def test_condensed_solve_equals_the_full_solve(coarse_model):
+    """Condensing onto the footprint DOFs (one factorisation for every contact set) gives
+    the full penalty solve's pad forces and contact set, frictionless and bonded."""
+    shape, pts, tets, pads = coarse_model
+    model = fs.static_torso(pts, tets, pads, shape.pinned_height, resolution=2e-3)
+    full_f, full = _ring_b_force(model, -12e-3)
+    moves = np.zeros((3, 3))
+    moves[0, 0] = -12e-3
+    cond = fs.condensed_contact(model, fs.condense(model), moves)
+    assert np.array_equal(cond["active"], full["active"])
+    np.testing.assert_allclose(cond["forces"], full_f, rtol=0, atol=1e-9 * np.abs(full_f).max())
+    pad_moves = np.array([moves[p.ring] for p in pads])
+    bonded_full = fs.solve_tied(model, pad_moves, full["active"], bonded=True)[1]
+    bonded = fs.condensed_contact(model, fs.condense(model, bonded=True), moves, active=full["active"])["forces"]
+    np.testing.assert_allclose(bonded, bonded_full, rtol=0, atol=1e-9 * np.abs(bonded_full).max())

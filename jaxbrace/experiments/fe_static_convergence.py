@@ -13,7 +13,8 @@ in section 3.1 of its report. Two sequences:
 
 Per level: the static level-stiffness matrix (one ring pushed -12 mm at a time, the others
 held), frictionless pads (tangential free) and bonded (no slip on the same contact set),
-and the all-rings stiffness. Linear: k is exactly proportional to E.
+(up to BONDED_MAX_VERTICES) and the all-rings stiffness. Linear: k is exactly
+proportional to E.
 """
 
 import os
@@ -32,9 +33,15 @@ NAMES = ("T11", "T7", "T4")
 GRADED = {20: (0.020, 0.06), 14: (0.014, 0.05), 10: (0.010, 0.04), 7: (0.007, 0.035), 5: (0.005, 0.03)}
 
 
+BONDED_MAX_VERTICES = 12000  # the bonded variant triples the condensed solves: coarser levels only
+
+
 def level_row(sequence, mesh, model, runtime_build, extra):
     t0 = time.perf_counter()
-    res = fs.level_stiffness(model, bonded_too=True)
+    bonded = len(model.points) <= BONDED_MAX_VERTICES
+    res = fs.level_stiffness(model, bonded_too=bonded)
+    if not bonded:
+        res["K_bonded"], res["k_all_bonded"] = np.full((3, 3), np.nan), np.full(3, np.nan)
     row = dict(sequence=sequence, mesh=mesh, **extra, n_vertices=len(model.points), n_tets=len(model.tets))
     for i, n in enumerate(NAMES):
         row[f"k_{n}"] = float(res["K"][i, i])

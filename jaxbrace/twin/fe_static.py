@@ -429,15 +429,101 @@ def solve_contact(model: StaticTorso, ring_moves, max_iter=30):
     raise RuntimeError(f"contact set did not settle in {max_iter} iterations")
 
 
+class Condensed(NamedTuple):
+    """The model condensed onto its footprint DOFs (`condense`): the pads' ties only
+    touch the footprint nodes and the load is only there, so one factorisation of the
+    pinned stiffness and G = V^T K^-1 V serve every contact set and every move."""
+
+    flexibility: np.ndarray  # (m, m) G, m/N: footprint-DOF displacements per unit force
+    interp: sp.csr_matrix  # (Q R, m) the tied component r of u at point q: t = interp s
+    directions: np.ndarray  # (P, R, 3) the tied directions per pad (R = 1: n; R = 3: x, y, z)
+    bonded: bool
+
+
+def condense(model: StaticTorso, bonded=False, chunk=256):
+    """Factorise the pinned stiffness once (SuperLU) and compute the flexibility G of
+    the footprint DOFs: per (footprint node, pad) the pad's normal (frictionless) or x,
+    y, z (bonded). Cost: one factorisation and m triangular solves."""
+    n_pads = len(model.pads)
+    normals = np.array([p.normal for p in model.pads])
+    dirs = np.broadcast_to(np.eye(3), (n_pads, 3, 3)).copy() if bonded else normals[:, None, :]
+    r_dim = dirs.shape[1]
+    node_pad = model.quad_nodes * n_pads + model.quad_pad[:, None]  # (Q, 3) keys
+    keys, inverse = np.unique(node_pad.ravel(), return_inverse=True)
+    inverse = inverse.reshape(node_pad.shape)
+    nodes, pads = keys // n_pads, keys % n_pads
+    m = len(keys) * r_dim
+    n = 3 * len(model.points)
+    # V: column c = key k, direction r: dirs[pad, r] at the node's 3 DOFs.
+    cols = np.repeat(np.arange(m), 3)
+    rows = (3 * np.repeat(nodes, r_dim)[:, None] + np.arange(3)).ravel()
+    vals = dirs[np.repeat(pads, r_dim), np.tile(np.arange(r_dim), len(keys))].ravel()
+    v = sp.coo_matrix((vals, (rows, cols)), shape=(n, m)).tocsr()[model.free]
+    if v.shape[1] != m or abs(v).sum() < m - 1e-9:  # a footprint node pinned
+        raise ValueError("a pad footprint touches a pinned node")
+    lu = spla.splu(sp.csc_matrix(model.stiffness[model.free][:, model.free]), permc_spec="MMD_AT_PLUS_A")
+    g = np.zeros((m, m))
+    vt = v.T.tocsr()
+    for c0 in range(0, m, chunk):
+        g[:, c0:c0 + chunk] = vt @ lu.solve(v[:, c0:c0 + chunk].toarray())
+    g = 0.5 * (g + g.T)
+    q = len(model.quad_weight)
+    irows = (r_dim * np.arange(q)[:, None, None] + np.arange(r_dim)[None, None, :]) * np.ones((1, 3, 1), int)
+    icols = r_dim * inverse[:, :, None] + np.arange(r_dim)[None, None, :]
+    ivals = np.broadcast_to(model.quad_shape[:, :, None], irows.shape)
+    interp = sp.coo_matrix((ivals.ravel(), (irows.ravel(), icols.ravel())), shape=(q * r_dim, m)).tocsr()
+    return Condensed(g, interp, dirs, bonded)
+
+
+def condensed_contact(model: StaticTorso, cond: Condensed, ring_moves, active=None, max_iter=30):
+    """`solve_contact` on the condensed model (the same equations, no displacement field
+    returned): forces (P, 3) on the torso, active (Q,), iterations. With `active` given
+    the set is used as is (one solve), else found by the semi-smooth Newton iteration."""
+    ring_moves = np.asarray(ring_moves, float)
+    moves = np.array([ring_moves[p.ring] for p in model.pads])
+    normals = np.array([p.normal for p in model.pads])
+    r_dim = cond.directions.shape[1]
+    qp = model.quad_pad
+    delta = np.einsum("qri,qi->qr", cond.directions[qp], moves[qp])  # (Q, R) targets
+    ncomp = np.einsum("qri,qi->qr", cond.directions[qp], normals[qp])  # normal part of each component
+    w = model.alpha * model.quad_weight
+    scale = max(1e-30, float(np.abs(moves).max()))
+    fixed = active is not None
+    if active is None:
+        push = ring_moves.sum(axis=0)
+        moving = np.linalg.norm(moves, axis=1) > 0
+        active = np.where(moving, np.einsum("pi,pi->p", normals, moves) < 0, normals @ push > 0)[qp]
+    seen = []
+    for it in range(1, max_iter + 1):
+        wa = np.repeat(np.where(active, w, 0.0), r_dim)
+        h = cond.interp.T @ sp.diags(wa) @ cond.interp
+        rhs = cond.flexibility @ (cond.interp.T @ (wa * delta.ravel()))
+        s = np.linalg.solve(np.eye(len(rhs)) + cond.flexibility @ h.toarray(), rhs)
+        t = (cond.interp @ s).reshape(-1, r_dim)
+        fq = (np.where(active, w, 0.0)[:, None] * (delta - t))  # (Q, R) along the directions
+        forces = np.zeros((len(model.pads), 3))
+        np.add.at(forces, qp, np.einsum("qr,qri->qi", fq, cond.directions[qp]))
+        pen = np.einsum("qr,qr->q", ncomp, t - delta)
+        new = pen > 1e-9 * scale
+        if fixed or np.array_equal(new, active) or any(np.array_equal(new, x) for x in seen):
+            return dict(forces=forces, active=active, iterations=it)
+        seen.append(active)
+        active = new
+    raise RuntimeError(f"contact set did not settle in {max_iter} iterations")
+
+
 def level_stiffness(model: StaticTorso, move=-12e-3, bonded_too=False):
     """Static level-stiffness matrix K (3, 3) N/m: K[i, j] = x force of ring i's pads on the
     torso / x move of ring j, ring j alone moved by `move` along x (the others held home),
     and the all-rings stiffness k_all (3,) (every ring moved; force / move), which equals
-    the row sums of K only where the contact set is the same. bonded_too: also K_bonded,
-    k_all_bonded (no slip on the same contact sets). Runs: one_ring (3,), all_rings
-    (`solve_contact` dicts)."""
+    the row sums of K only where the contact set is the same. Frictionless pads (the
+    model's tangential setting is not used here); bonded_too: also K_bonded, k_all_bonded
+    (no slip, on the frictionless contact sets). Runs: one_ring (3,), all_rings (dicts of
+    `condensed_contact`). Solved on the condensed model (`condense`)."""
     ring_of = np.array([p.ring for p in model.pads])
     per_ring = lambda f: np.array([f[ring_of == i, 0].sum() / move for i in range(3)])
+    cond = condense(model)
+    cond_b = condense(model, bonded=True) if bonded_too else None
     cases = []
     for j in range(4):
         moves = np.zeros((3, 3))
@@ -445,10 +531,9 @@ def level_stiffness(model: StaticTorso, move=-12e-3, bonded_too=False):
             moves[j, 0] = move
         else:
             moves[:, 0] = move
-        res = solve_contact(model, moves)
+        res = condensed_contact(model, cond, moves)
         if bonded_too:
-            pm = np.array([moves[p.ring] for p in model.pads])
-            res["forces_bonded"] = solve_tied(model, pm, res["active"], res["u"], bonded=True)[1]
+            res["forces_bonded"] = condensed_contact(model, cond_b, moves, active=res["active"])["forces"]
         cases.append(res)
     out = dict(K=np.stack([per_ring(c["forces"]) for c in cases[:3]], axis=1), k_all=per_ring(cases[3]["forces"]),
                one_ring=cases[:3], all_rings=cases[3])
