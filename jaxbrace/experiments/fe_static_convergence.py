@@ -2,7 +2,7 @@
 
 `python -m jaxbrace.experiments.fe_static_convergence [--out results] [--uniform 3 4 ...]
 [--graded 20 14 10 ...]` writes `<out>/mujoco/fe_static_convergence.csv` after each level
-(partial results survive) and `fe_static_convergence.png`; `jaxbrace twin` quotes the CSV
+(partial results survive; levels of earlier runs that this one does not redo are kept) and `fe_static_convergence.png`; `jaxbrace twin` quotes the CSV
 in section 3.1 of its report. Two sequences:
 
 - "uniform": fe_torso's own n x n x 2n meshes, pads and pinning (y < pinned_height), the
@@ -122,14 +122,15 @@ def plot(path, rows, mujoco_rows=None):
 def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10, 12), graded=(20, 14, 10, 7),
                            config_dir=None, log=print):
     """Run the levels (uniform first, then graded), rewriting the CSV after each."""
-    from .twin_report import read_convergence
+    from .twin_report import read_convergence, read_static_convergence
 
     out_dir = os.path.join(out_root, "mujoco")
     os.makedirs(out_dir, exist_ok=True)
     brace = jb.load_config(jb.config_paths(config_dir)["brace"])
     path = os.path.join(out_dir, "fe_static_convergence.csv")
     mujoco_rows = read_convergence(os.path.join(out_dir, "fe_convergence.csv"))
-    rows = []
+    redo = {f"{n}x{n}x{2 * n}" for n in uniform} | {f"graded {GRADED[h][0] * 1e3:g} mm" for h in graded if h in GRADED}
+    rows = [r for r in (read_static_convergence(path) or []) if r["mesh"] not in redo]  # earlier runs' levels
     jobs = [(lambda n=n: run_uniform(brace, n)) for n in uniform]
     for h in graded:
         if h not in GRADED:
@@ -138,6 +139,7 @@ def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10,
     for job in jobs:
         row = job()
         rows.append(row)
+        rows.sort(key=lambda r: (r["sequence"] != "uniform", -r["h_fine_mm"]))
         out = with_changes(rows)
         write_csv(path, out)
         plot(os.path.join(out_dir, "fe_static_convergence.png"), out, mujoco_rows)

@@ -139,6 +139,24 @@ def read_static_convergence(path):
     return rows or None
 
 
+def _richardson(h, k):
+    """(k_inf, p) from three levels k(h) = k_inf + C h^p, or None when the differences
+    change sign or do not shrink (h decreasing)."""
+    d1, d2 = k[0] - k[1], k[1] - k[2]
+    if d1 == 0 or d2 == 0 or (d1 > 0) != (d2 > 0) or abs(d2) >= abs(d1):
+        return None
+    # Solve d1 / d2 = (h0^p - h1^p) / (h1^p - h2^p) for p by bisection.
+    f = lambda p: (h[0] ** p - h[1] ** p) / (h[1] ** p - h[2] ** p) - d1 / d2
+    lo, hi = 0.05, 6.0
+    if f(lo) * f(hi) > 0:
+        return None
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(lo) * f(mid) > 0 else (lo, mid)
+    p = 0.5 * (lo + hi)
+    return k[2] - d2 / ((h[1] / h[2]) ** p - 1), p
+
+
 def _static_convergence_text(rows, conv):
     """Section 3.1's static-FE part: the sequences, the verdict per sequence computed from
     the last two levels, the converged stiffness with its uncertainty, the flat-punch bound,
@@ -192,7 +210,14 @@ def _static_convergence_text(rows, conv):
         e_bonded = [fe.YOUNG * p / last[f"k_bonded_{n}"] / 1e3 for p, n in zip(paper, names)]
         e_invivo = [fe.YOUNG * IN_VIVO_STIFFNESS[0] / k / 1e3 for k in k_conv]
         status = "converged" if verdicts[best][2] else "finest, not converged"
-        text += ["", f"One-ring stiffness ({best} {last['mesh']}, {status}), frictionless: "
+        sh0 = fe.TorsoShape()
+        study = f"{sh0.n_cross}x{sh0.n_cross}x{sh0.n_height}"
+        study_row = next((m for m in (conv or []) if m["mesh"] == study), None)
+        study_text = ("" if study_row is None else
+                      f" The MuJoCo study mesh's ({study}) one-ring static secant is "
+                      + ", ".join(f"{study_row[f'k_static_{n}'] / k:.2f}" for n, k in zip(names, k_conv))
+                      + f" x these values (T11, T7, T4).")
+        text += ["", f"One-ring stiffness ({last['mesh']}, {status}), frictionless: "
                      + ", ".join(f"{n} {k:.0f} +/- {u:.1f} %" for n, k, u in zip(names, k_conv, unc))
                      + f" N/m (the uncertainty is the last level's change); bonded "
                      + ", ".join(f"{last[f'k_bonded_{n}']:.0f}" for n in names)
@@ -203,7 +228,18 @@ def _static_convergence_text(rows, conv):
                      f"so the paper's Table 3 values need E = " + ", ".join(f"{e:.0f}" for e in e_paper)
                      + " kPa (T11, T7, T4; bonded pads: " + ", ".join(f"{e:.0f}" for e in e_bonded)
                      + f" kPa) and the in-vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m needs "
-                     + ", ".join(f"{e:.0f}" for e in e_invivo) + " kPa, instead of the paper's 10 kPa."]
+                     + ", ".join(f"{e:.0f}" for e in e_invivo) + " kPa, instead of the paper's 10 kPa." + study_text]
+        rs = [r for r in rows if r["sequence"] == best]
+        if len(rs) >= 3:
+            ext = [_richardson([r["h_fine_mm"] for r in rs[-3:]], [r[f"k_{n}"] for r in rs[-3:]]) for n in names]
+            if all(e is not None for e in ext):
+                text += ["", f"Richardson extrapolation of the last three {best} levels (k = k_inf + C h^p, h = "
+                             f"h_fine): k_inf = " + ", ".join(f"{n} {e[0]:.0f}" for n, e in zip(names, ext))
+                         + " N/m, observed order p = " + ", ".join(f"{e[1]:.2f}" for e in ext)
+                         + " (an estimate of where the sequence is going, not a converged level)."]
+            else:
+                text += ["", f"The last three {best} levels do not change monotonically at a steady rate: no "
+                             "Richardson extrapolation."]
     text += ["", "![static FE convergence](fe_static_convergence.png)", ""]
     return "\n".join(text)
 
