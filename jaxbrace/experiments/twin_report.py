@@ -207,7 +207,10 @@ def _static_convergence_text(rows, conv):
         k_pad = 2 * a_eq * fe.YOUNG / (1 - fe.POISSON**2)
         paper = [TABLE3_FE_STIFFNESS[k][0] for k in range(3)]
         e_paper = [fe.YOUNG * p / k / 1e3 for p, k in zip(paper, k_conv)]
-        e_bonded = [fe.YOUNG * p / last[f"k_bonded_{n}"] / 1e3 for p, n in zip(paper, names)]
+        with_b = [r for r in rows if r["sequence"] == best and np.isfinite(r["k_bonded_T11"])]
+        lb = with_b[-1] if with_b else last
+        ratio_b = [lb[f"k_bonded_{n}"] / lb[f"k_{n}"] for n in names]  # bonded / frictionless
+        e_bonded = [e / rb for e, rb in zip(e_paper, ratio_b)]
         e_invivo = [fe.YOUNG * IN_VIVO_STIFFNESS[0] / k / 1e3 for k in k_conv]
         status = "converged" if verdicts[best][2] else "finest, not converged"
         sh0 = fe.TorsoShape()
@@ -219,9 +222,9 @@ def _static_convergence_text(rows, conv):
                       + f" x these values (T11, T7, T4).")
         text += ["", f"One-ring stiffness ({last['mesh']}, {status}), frictionless: "
                      + ", ".join(f"{n} {k:.0f} +/- {u:.1f} %" for n, k, u in zip(names, k_conv, unc))
-                     + f" N/m (the uncertainty is the last level's change); bonded "
-                     + ", ".join(f"{last[f'k_bonded_{n}']:.0f}" for n in names)
-                     + f" N/m. Flat-punch bound 2aE/(1 - nu^2) = {k_pad:.0f} N/m per pad (a = {1e3 * a_eq:.1f} mm), "
+                     + f" N/m (the uncertainty is the last level's change); bonded pads are "
+                     + ", ".join(f"{rb:.2f}" for rb in ratio_b)
+                     + f" x stiffer (on {lb['mesh']}, the finest level with the bonded variant). Flat-punch bound 2aE/(1 - nu^2) = {k_pad:.0f} N/m per pad (a = {1e3 * a_eq:.1f} mm), "
                      f"{3 * k_pad:.0f} N/m for the three pressing pads of a ring on a half-space: the ring's stiffness "
                      f"is {min(k_conv) / (3 * k_pad):.2f} to {max(k_conv) / (3 * k_pad):.2f} x that (the free column "
                      f"bends and shears in series with the pads). k is exactly proportional to E in the linear model, "
@@ -229,6 +232,13 @@ def _static_convergence_text(rows, conv):
                      + " kPa (T11, T7, T4; bonded pads: " + ", ".join(f"{e:.0f}" for e in e_bonded)
                      + f" kPa) and the in-vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m needs "
                      + ", ".join(f"{e:.0f}" for e in e_invivo) + " kPa, instead of the paper's 10 kPa." + study_text]
+        kmat = [[last[f"k_{a}"] if a == b else last[f"K_{a}_{b}"] for b in names] for a in names]
+        text += ["", f"Static level-stiffness matrix on {last['mesh']} (N/m; K[i, j] = force at ring i / move of "
+                     f"ring j, frictionless): " + "; ".join(f"{a}: " + ", ".join(f"{v:.0f}" for v in row)
+                                                          for a, row in zip(names, kmat))
+                 + "; row sums " + ", ".join(f"{sum(row):.0f}" for row in kmat) + " against the all-rings run's "
+                 + ", ".join(f"{last[f'k_all_{n}']:.0f}" for n in names)
+                 + " (the contact set differs when every ring pushes, so superposition is not exact)."]
         rs = [r for r in rows if r["sequence"] == best]
         if len(rs) >= 3:
             ext = [_richardson([r["h_fine_mm"] for r in rs[-3:]], [r[f"k_{n}"] for r in rs[-3:]]) for n in names]
