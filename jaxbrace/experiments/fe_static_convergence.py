@@ -119,7 +119,7 @@ def plot(path, rows, mujoco_rows=None):
     plt.close(fig)
 
 
-def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10, 12), graded=(20, 14, 10, 7),
+def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10, 12), graded=(20, 14, 10, 7, 5),
                            config_dir=None, log=print):
     """Run the levels (uniform first, then graded), rewriting the CSV after each."""
     from .twin_report import read_convergence, read_static_convergence
@@ -155,7 +155,7 @@ def main(argv=None):
     parser.add_argument("--out", default="results")
     parser.add_argument("--config", default=None)
     parser.add_argument("--uniform", type=int, nargs="*", default=[3, 4, 5, 6, 7, 8, 9, 10, 12])
-    parser.add_argument("--graded", type=int, nargs="*", default=[20, 14, 10, 7])
+    parser.add_argument("--graded", type=int, nargs="*", default=[20, 14, 10, 7, 5])
     args = parser.parse_args(argv)
     run_static_convergence(args.out, tuple(args.uniform), tuple(args.graded), args.config,
                            log=lambda m: print(m, flush=True))
