@@ -23,6 +23,7 @@ from .paper import (
     IN_VIVO_STIFFNESS,
     LEVELS,
     LITERATURE_PRESSURE_RANGE_KPA,
+    TABLE3_FE_STIFFNESS,
 )
 
 
@@ -123,6 +124,134 @@ def read_convergence(path):
             if k != "mesh":
                 r[k] = float(v)
     return rows or None
+
+
+def read_static_convergence(path):
+    """Rows of fe_static_convergence.csv (`python -m jaxbrace.experiments.fe_static_convergence`), or None."""
+    if not os.path.exists(path):
+        return None
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    for r in rows:
+        for k, v in r.items():
+            if k not in ("sequence", "mesh"):
+                r[k] = float(v)
+    return rows or None
+
+
+def _richardson(h, k):
+    """(k_inf, p) from three levels k(h) = k_inf + C h^p, or None when the differences
+    change sign or do not shrink (h decreasing)."""
+    d1, d2 = k[0] - k[1], k[1] - k[2]
+    if d1 == 0 or d2 == 0 or (d1 > 0) != (d2 > 0) or abs(d2) >= abs(d1):
+        return None
+    # Solve d1 / d2 = (h0^p - h1^p) / (h1^p - h2^p) for p by bisection.
+    f = lambda p: (h[0] ** p - h[1] ** p) / (h[1] ** p - h[2] ** p) - d1 / d2
+    lo, hi = 0.05, 6.0
+    if f(lo) * f(hi) > 0:
+        return None
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(lo) * f(mid) > 0 else (lo, mid)
+    p = 0.5 * (lo + hi)
+    return k[2] - d2 / ((h[1] / h[2]) ** p - 1), p
+
+
+def _static_convergence_text(rows, conv):
+    """Section 3.1's static-FE part: the sequences, the verdict per sequence computed from
+    the last two levels, the converged stiffness with its uncertainty, the flat-punch bound,
+    and the E that matches the paper (k is proportional to E in the linear model)."""
+    if rows is None:
+        return ("Static FE: not in this run (`python -m jaxbrace.experiments.fe_static_convergence --out results` "
+                "writes `fe_static_convergence.csv`).\n")
+    names = ("T11", "T7", "T4")
+    cols = ["sequence", "mesh", "n_vertices", "n_tets", "k_T11", "k_T7", "k_T4", "change_T11_pct", "change_T7_pct",
+            "change_T4_pct", "k_bonded_T11", "k_bonded_T7", "k_bonded_T4", "k_all_T11", "k_all_T7", "k_all_T4",
+            "runtime_s"]
+    verdicts, worst = {}, {}
+    for seq in ("uniform", "graded"):
+        rs = [r for r in rows if r["sequence"] == seq]
+        if len(rs) < 2:
+            continue
+        worst[seq] = max(abs(rs[-1][f"change_{n}_pct"]) for n in names)
+        verdicts[seq] = (rs[-2]["mesh"], rs[-1]["mesh"], worst[seq] < 5.0)
+    lines = []
+    for seq, (a, b, ok) in verdicts.items():
+        lines.append(f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
+                     f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
+    best = "graded" if "graded" in verdicts else next(iter(verdicts), None)
+    text = [_md_table(rows, cols), "",
+            "Static FE (`twin/fe_static.py`): the same torso, material, weightless body and pinning, as linear "
+            "elasticity on the same linear tetrahedra (scipy.sparse), each pad a rigid flat punch tied to the surface "
+            "over its 2 x 3 cm footprint (a penalty over a quadrature of the footprint), unilateral point by point "
+            "(a footprint point is in contact where the surface would penetrate the pad). k = x force of the ring's "
+            "pads / its x move, one ring at a time (the others held home), frictionless pads (tangential free); "
+            "k_bonded ties the tangential displacement too (no slip) on the same contact set; k_all moves every "
+            "ring. \"uniform\" is the MuJoCo study's own meshes, pads and pinning; \"graded\" is locally refined "
+            "(cells of h_fine over the pads and the surface under them, growing to h_coarse elsewhere; a node plane "
+            "at the pinned height). change = against the previous level of the same sequence.", ""]
+    text += lines
+    if conv is not None:
+        both = [(m, r) for m in conv for r in rows if r["sequence"] == "uniform" and r["mesh"] == m["mesh"]]
+        if both:
+            ratios = [r[f"k_{n}"] / m[f"k_static_{n}"] for m, r in both for n in names]
+            text += ["", f"On the same uniform meshes ({both[0][0]['mesh']} to {both[-1][0]['mesh']}) the static FE "
+                         f"gives {min(ratios):.2f} to {max(ratios):.2f} x the MuJoCo flex's static secant (one ring; "
+                         f"contact with a 2 mm flex radius and dynamics there, a tied punch here): the same trend, "
+                         f"not the same number."]
+    if best is not None:
+        last = [r for r in rows if r["sequence"] == best][-1]
+        k_conv = [last[f"k_{n}"] for n in names]
+        unc = [abs(last[f"change_{n}_pct"]) for n in names]
+        a_eq = np.sqrt(fe.PAD_AREA / np.pi)
+        k_pad = 2 * a_eq * fe.YOUNG / (1 - fe.POISSON**2)
+        paper = [TABLE3_FE_STIFFNESS[k][0] for k in range(3)]
+        e_paper = [fe.YOUNG * p / k / 1e3 for p, k in zip(paper, k_conv)]
+        with_b = [r for r in rows if r["sequence"] == best and np.isfinite(r["k_bonded_T11"])]
+        lb = with_b[-1] if with_b else last
+        ratio_b = [lb[f"k_bonded_{n}"] / lb[f"k_{n}"] for n in names]  # bonded / frictionless
+        e_bonded = [e / rb for e, rb in zip(e_paper, ratio_b)]
+        e_invivo = [fe.YOUNG * IN_VIVO_STIFFNESS[0] / k / 1e3 for k in k_conv]
+        status = "converged" if verdicts[best][2] else "finest, not converged"
+        sh0 = fe.TorsoShape()
+        study = f"{sh0.n_cross}x{sh0.n_cross}x{sh0.n_height}"
+        study_row = next((m for m in (conv or []) if m["mesh"] == study), None)
+        study_text = ("" if study_row is None else
+                      f" The MuJoCo study mesh's ({study}) one-ring static secant is "
+                      + ", ".join(f"{study_row[f'k_static_{n}'] / k:.2f}" for n, k in zip(names, k_conv))
+                      + f" x these values (T11, T7, T4).")
+        text += ["", f"One-ring stiffness ({last['mesh']}, {status}), frictionless: "
+                     + ", ".join(f"{n} {k:.0f} +/- {u:.1f} %" for n, k, u in zip(names, k_conv, unc))
+                     + f" N/m (the uncertainty is the last level's change); bonded pads are "
+                     + ", ".join(f"{rb:.2f}" for rb in ratio_b)
+                     + f" x stiffer (on {lb['mesh']}, the finest level with the bonded variant). Flat-punch bound 2aE/(1 - nu^2) = {k_pad:.0f} N/m per pad (a = {1e3 * a_eq:.1f} mm), "
+                     f"{3 * k_pad:.0f} N/m for the three pressing pads of a ring on a half-space: the ring's stiffness "
+                     f"is {min(k_conv) / (3 * k_pad):.2f} to {max(k_conv) / (3 * k_pad):.2f} x that (the free column "
+                     f"bends and shears in series with the pads). k is exactly proportional to E in the linear model, "
+                     f"so the paper's Table 3 values need E = " + ", ".join(f"{e:.0f}" for e in e_paper)
+                     + " kPa (T11, T7, T4; bonded pads: " + ", ".join(f"{e:.0f}" for e in e_bonded)
+                     + f" kPa) and the in-vivo {IN_VIVO_STIFFNESS[0]:.0f} N/m needs "
+                     + ", ".join(f"{e:.0f}" for e in e_invivo) + " kPa, instead of the paper's 10 kPa." + study_text]
+        kmat = [[last[f"k_{a}"] if a == b else last[f"K_{a}_{b}"] for b in names] for a in names]
+        text += ["", f"Static level-stiffness matrix on {last['mesh']} (N/m; K[i, j] = force at ring i / move of "
+                     f"ring j, frictionless): " + "; ".join(f"{a}: " + ", ".join(f"{v:.0f}" for v in row)
+                                                          for a, row in zip(names, kmat))
+                 + "; row sums " + ", ".join(f"{sum(row):.0f}" for row in kmat) + " against the all-rings run's "
+                 + ", ".join(f"{last[f'k_all_{n}']:.0f}" for n in names)
+                 + " (the contact set differs when every ring pushes, so superposition is not exact)."]
+        rs = [r for r in rows if r["sequence"] == best]
+        if len(rs) >= 3:
+            ext = [_richardson([r["h_fine_mm"] for r in rs[-3:]], [r[f"k_{n}"] for r in rs[-3:]]) for n in names]
+            if all(e is not None for e in ext):
+                text += ["", f"Richardson extrapolation of the last three {best} levels (k = k_inf + C h^p, h = "
+                             f"h_fine): k_inf = " + ", ".join(f"{n} {e[0]:.0f}" for n, e in zip(names, ext))
+                         + " N/m, observed order p = " + ", ".join(f"{e[1]:.2f}" for e in ext)
+                         + " (an estimate of where the sequence is going, not a converged level)."]
+            else:
+                text += ["", f"The last three {best} levels do not change monotonically at a steady rate: no "
+                             "Richardson extrapolation."]
+    text += ["", "![static FE convergence](fe_static_convergence.png)", ""]
+    return "\n".join(text)
 
 
 def _cross_check_text(cc, facts):
@@ -244,8 +373,8 @@ def _convergence_text(conv):
             "change_T4_pct", "k_static_T11", "k_static_T7", "k_static_T4", "runtime_s"]
     return f"""{_md_table(rows, cols)}
 
-One ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes (uniform
-refinement; local refinement under the pads was not done). Largest change of a ring's
+MuJoCo flex: one ring at a time, the paper's 1 s cubic + 0.5 s hold, n x n x 2n meshes
+(uniform refinement; the static FE below refines locally). Largest change of a ring's
 stiffness between the last two levels ({conv[-2]['mesh'] if len(conv) > 1 else '-'} -> {last['mesh']}): {worst:.1f} %, {verdict}.
 The stiffness falls with every refinement (linear tetrahedra lock: a coarse mesh is too
 stiff); at the finest level a surface facet is about {facet_w:.1f} x {facet_h:.1f} cm (perimeter / 4n x
@@ -255,7 +384,7 @@ finest level costs minutes per run on 2 cores.
 """
 
 
-def _fe_text(fer, conv):
+def _fe_text(fer, conv, static_conv=None):
     meta = fer["meta"]
     sh, pa = meta["shape"], meta["params"]
     t3, pr, t4, sens = fer["t3"], fer["pressure"], fer["t4"], fer["sensitivity"]
@@ -324,6 +453,10 @@ scenario; "one ring" moves one ring while the other two hold home. FE part of th
 
 {_convergence_text(conv)}
 {factor_text}
+
+#### 3.1b Static linear FE: local refinement under the pads
+
+{_static_convergence_text(static_conv, conv)}
 
 ### 3.2 Table 3 analogue (N/m, this run's mesh)
 
@@ -435,7 +568,7 @@ move).
 """
 
 
-def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick):
+def write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick, static_conv=None):
     text = f"""# MuJoCo / MJX twin of the brace
 
 Regenerate with `jaxbrace twin --out results{' --quick' if quick else ''}` ({wall:.0f} s on this machine, CPU-only JAX).
@@ -444,7 +577,7 @@ Code: `jaxbrace/twin/` (models, rollouts), `jaxbrace/experiments/twin_checks.py`
 
 {_cross_check_text(cc, facts)}
 {_limb_text(lc, lf, gap_facts)}
-{_fe_text(fer, conv)}
+{_fe_text(fer, conv, static_conv)}
 ## 4. Throughput (CPU, this machine, one run)
 
 {_md_table(tp) if tp else "Not in a --quick run."}
@@ -494,7 +627,8 @@ def run_twin(out_root="results", config_dir=None, quick=False, log=print):
         tp = tc.throughput(brace, torso)
         write_csv(os.path.join(out_dir, "throughput.csv"), tp)
     wall = time.perf_counter() - t0
-    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick)
+    static_conv = read_static_convergence(os.path.join(out_dir, "fe_static_convergence.csv"))
+    write_report(out_dir, cc, facts, lc, lf, gap_facts, fer, conv, tp, wall, quick, static_conv)
     log(f"wrote {out_dir}/ in {wall:.0f} s")
     return facts
 
