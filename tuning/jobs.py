@@ -117,6 +117,16 @@ class Context:
         return np.load(path)
 
 
+def _run_description(ctx: Context, controller: str = "npic") -> dict:
+    """The scenario (structure) and the move (data: `base.reference`) a job ran, for its summary."""
+    ref = ctx.base.reference
+    return dict(ctx.scenario(controller)._asdict(),
+                displacement=np.asarray(ref.displacement).tolist(),
+                move_duration=float(ref.move_duration),
+                initial_offset=np.asarray(ref.initial_offset).tolist(),
+                seed=int(ctx.base.seed))
+
+
 def _gains(spec, x):
     x, i, out = np.asarray(x), 0, {}
     for n, s in zip(spec.names, spec.sizes):
@@ -181,7 +191,7 @@ def job_tune(ctx: Context, resume=False):
     best = min(res.best_loss, cm["best_loss"])
     target = best + 0.01 * abs(best)
     summary = dict(
-        scenario=ctx.scenario("npic")._asdict(),
+        scenario=_run_description(ctx, "npic"),
         start="paper gain set 1",
         gradient=dict(gains=_gains(spec, res.best_x), loss=res.best_loss,
                       iterations=len(res.history), rollouts=len(res.history),
@@ -231,7 +241,7 @@ def job_mc(ctx: Context, n=None):
                                        status=m.status)
         log(f"MC {name}: {s['status_counts']} in {s['seconds_incl_compile']:.1f} s")
     summary = dict(n_patients=n, seed=ctx.cfg["patients"]["seed"],
-                   scenario=ctx.scenario()._asdict(), results=out)
+                   scenario=_run_description(ctx), results=out)
     rows = []
     for name, d in per.items():
         for i in range(n):
