@@ -136,6 +136,27 @@ from ._integrate import rollout as rollout
 from ._integrate import step as step
 from ._trajectory import cubic_trajectory as cubic_trajectory
 
+# Patient identification (per ring [M, C, K] of the torso in x) and per-patient feedforward
+from ._control import feedforward_force as feedforward_force
+from ._identification import IDENTIFIABLE_REL_STDERR as IDENTIFIABLE_REL_STDERR
+from ._identification import PARAMETER_NAMES as PARAMETER_NAMES
+from ._identification import CalibrationRecord as CalibrationRecord
+from ._identification import Identification as Identification
+from ._identification import TorsoRLSState as TorsoRLSState
+from ._identification import calibration_record as calibration_record
+from ._identification import eq40_wrench as eq40_wrench
+from ._identification import fisher_information as fisher_information
+from ._identification import identify_eq40 as identify_eq40
+from ._identification import identify_least_squares as identify_least_squares
+from ._identification import identify_output_error as identify_output_error
+from ._identification import identify_rls as identify_rls
+from ._identification import output_error_loss as output_error_loss
+from ._identification import predicted_force as predicted_force
+from ._identification import regressor as regressor
+from ._identification import torso_rls_init as torso_rls_init
+from ._identification import torso_rls_update as torso_rls_update
+from ._identification import with_torso_x as with_torso_x
+
 # Linear algebra and devices
 from ._linalg import solve as solve
 from ._linalg import solve_spd as solve_spd

@@ -12,6 +12,23 @@ F_e^m - F_ref for force tracking and F_e^d of Eq. (39) for NPIC. Eq. (30) as pri
 writes -(F_ref - F_m), the opposite sign of Eq. (28)'s F_m, which would turn the
 compliance into positive force feedback; the consistent sign F_m - F_ref is used.
 
+Per-patient feedforward (not in the paper; issue 12): kind "pic_feedforward" is PIC with
+F_in = F_m - F_ref, F_ref = K^ x_d + C^ x_d' + M^ x_d'' from an identified torso
+(`ControllerParams.feedforward`, e.g. `jb.identify_least_squares`); kind "pic_adaptive"
+updates [M^, C^, K^] during the move by an RLS on the torso-side regressor
+[x'', x', x] (the actual pose, not the error; `ControllerParams.feedforward_rls`, theta0
+= the starting estimate) and feeds the current estimate forward the same way.
+Stability of pic_adaptive: F_ref depends on the estimate and the *desired* move only,
+never on the measured pose, so it is an exogenous input of the PIC loop. With the IDC
+tracking x_v, the error obeys (M_d + M_T) e'' + (C_d + C_T) e' + (K_d + K_T) e = u with
+u = F_T(x_d) - F_ref bounded whenever theta^ is; the loop is stable iff M_d + M_T,
+C_d + C_T, K_d + K_T > 0 (and the period dt resolves the admittance, dt * omega << 2,
+omega^2 = (K_d + K_T) / M_d). The estimate stays bounded (the RLS covariance is capped,
+`jaxbrace._rls`) and converges to the torso's when the move excites [x'', x', x]; the
+estimator's error obeys theta~_k = (I - L_k phi_k^T) theta~_{k-1} whatever the loop does,
+so there is no estimator-controller loop to destabilise. Feeding back K^ x (the measured
+pose) instead would close one: effective stiffness K_d + K_T - K^ (> 0 required).
+
 The controller itself (`Controller`, `controller_init`, `controller_step`) sees only a
 measurement (`Signals`: pose, rate, wrench, from `jaxbrace._sensors`) and its own
 parameters, among them its own model of the brace (`ControllerModel`); no parameter of
@@ -33,7 +50,7 @@ from ._types import Brace
 
 X_INDICES = (0, 6, 12)  # x coordinate of rings B, C, D in q
 
-CONTROLLERS = ("idc", "pic", "pic_force", "npic")
+CONTROLLERS = ("idc", "pic", "pic_force", "npic", "pic_feedforward", "pic_adaptive")
 
 
 class ControllerParams(NamedTuple):
@@ -49,6 +66,9 @@ class ControllerParams(NamedTuple):
     idc_kd: jnp.ndarray  # (18,) 1/s
     force_reference: jnp.ndarray  # (3,) F_ref at the end of the move (N), force tracking only
     rls: RLSParams
+    # per-patient feedforward (kinds pic_feedforward, pic_adaptive; None for the others)
+    feedforward: jnp.ndarray | None = None  # (3, 3) [M^, C^, K^] of the torso in x per ring
+    feedforward_rls: RLSParams | None = None  # pic_adaptive: torso-side RLS, theta0 = its start
 
 
 def with_npic_gains(params: ControllerParams, k) -> ControllerParams:
@@ -139,6 +159,18 @@ class ControllerState(NamedTuple):
     e_dot_prev: jnp.ndarray  # (3,)
     admittance: AdmittanceState
     rls: RLSState
+    torso_rls: RLSState | None = None  # pic_adaptive: torso-side [M^, C^, K^] (else None)
+
+
+def feedforward_force(theta, x_d, xd_d, xdd_d):
+    """(3,) F_ref = K^ x_d + C^ x_d' + M^ x_d'' per ring, theta (3, 3) [M^, C^, K^].
+
+    The force the torso would push back with along the desired move (rest pose at x = 0,
+    the home pose). Fed into the admittance as F_in = F_m - F_ref (kind pic_feedforward),
+    it moves the rest point of M_d e'' + C_d e' + K_d e = F_in to e = 0 when K^ = K_T:
+    at rest K_d e = K_T (x_d - e) - K^ x_d, so e = (K_T - K^) x_d / (K_T + K_d).
+    """
+    return theta[:, 0] * xdd_d + theta[:, 1] * xd_d + theta[:, 2] * x_d
 
 
 class Command(NamedTuple):
@@ -154,11 +186,16 @@ class Command(NamedTuple):
 
 def controller_init(ctrl: Controller, measurement: Signals) -> ControllerState:
     """Controller state before period 0, from the first measurement (the brace at rest)."""
+    if ctrl.kind == "pic_feedforward" and ctrl.params.feedforward is None:
+        raise ValueError("controller kind 'pic_feedforward' needs ControllerParams.feedforward (3, 3)")
+    if ctrl.kind == "pic_adaptive" and ctrl.params.feedforward_rls is None:
+        raise ValueError("controller kind 'pic_adaptive' needs ControllerParams.feedforward_rls")
     return ControllerState(
         qd_prev=measurement.qd,
         e_dot_prev=jnp.zeros(3),
         admittance=AdmittanceState(jnp.zeros(3), jnp.zeros(3)),
         rls=rls_init(ctrl.params.rls),
+        torso_rls=rls_init(ctrl.params.feedforward_rls) if ctrl.kind == "pic_adaptive" else None,
     )
 
 
@@ -202,6 +239,13 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
         elif ctrl.kind == "pic_force":
             shape = jnp.clip(t / ref.move_duration, 0.0, 1.0)
             force_in = force - p.force_reference * (3 * shape**2 - 2 * shape**3)
+        elif ctrl.kind == "pic_feedforward":
+            force_in = force - feedforward_force(p.feedforward, q_d[x_idx], qd_d[x_idx], qdd_d[x_idx])
+        elif ctrl.kind == "pic_adaptive":
+            # torso-side regressor on the actual pose (rest at x = 0): F = [M, C, K] . [x'', x', x]
+            phi_t = jnp.stack([qdd_prev[x_idx], qd[x_idx], q[x_idx]], axis=-1)
+            torso_rls = rls_update(p.feedforward_rls, cstate.torso_rls, phi_t, force)
+            force_in = force - feedforward_force(torso_rls.theta, q_d[x_idx], qd_d[x_idx], qdd_d[x_idx])
         else:  # npic
             force_in = npic_desired_force(p, rls.theta, e, e_dot, e_ddot, force)
         admittance, ev_ddot = admittance_step(p, cstate.admittance, force_in, dt)
@@ -218,4 +262,5 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
     tau = actuator_forces_from_terms(terms, f_tau)
     command = Command(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
                       force=force, theta_hat=rls.theta)
-    return command, ControllerState(qd, e_dot, admittance, rls)
+    torso_state = torso_rls if ctrl.kind == "pic_adaptive" else cstate.torso_rls
+    return command, ControllerState(qd, e_dot, admittance, rls, torso_state)

@@ -24,7 +24,11 @@ COMMANDS = {
     "tune": ("gain tuning, Monte Carlo, sweeps, landscape, Pareto (a JOB of tuning/)", "OUT/tuning/",
              True, True),
     "bench": ("benchmark of the closed-loop rollout against its peers", "OUT/bench/", True, False),
+    "patient": ("patient identification and per-patient feedforward control (a JOB)", "OUT/patient/",
+                True, True),
 }
+
+PATIENT_JOBS = ("design", "identify", "control", "mc", "fe", "report", "all")
 
 
 def _version() -> str:
@@ -87,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--resume", action="store_true", help="tune: continue from the checkpoint")
             p.add_argument("--patients", type=positive_int, default=None,
                            help="mc: number of patients (default: tuning.toml)")
+        if name == "patient":
+            p.add_argument("job", choices=PATIENT_JOBS, help="design | identify | control | mc (every "
+                           "step before it runs too) | fe | report | all")
         p.add_argument("--out", type=out_root, default=Path("results"),
                        help="root of the results tree (default: ./results)")
         p.add_argument("--config", type=config_dir, default=None,
@@ -129,6 +136,11 @@ def run(args) -> int:
         from .bench import run_bench
 
         run_bench(args.out, quick=args.quick, devices=args.devices, log=_log)
+    elif args.command == "patient":
+        from .patient import run_patient
+
+        run_patient(args.job, out_root=args.out, config_dir=args.config, quick=args.quick, seed=args.seed,
+                    log=_log)
     elif args.command == "tune":
         from tuning.cli import run_jobs
 
