@@ -32,7 +32,7 @@ FORCE_NOISE_N = 2.0
 NOISE_LEVELS = (0.5, 2.0, 5.0)
 WRONG_MASS_FACTOR = 3.0  # patients' x torso mass 3x what the prior and the IDC assume
 CAL_STEPS = 500  # calibration window (s = steps * dt): move + hold
-CONTROL_STEPS = 3000  # the 2 s move and 1 s of hold (as tuning)
+CONTROL_STEPS = 2500  # the paper's 2 s move and 0.5 s of hold (the feedforward loop settles in ~0.5 s)
 FORCE_COMPONENTS = (0, 1, 2, 6, 7, 8, 12, 13, 14)  # force (not torque) entries of the wrench
 METHODS = ("least_squares", "eq40", "output_error", "rls")
 OE_ITERS = 6
@@ -335,7 +335,8 @@ def controllers(base: jb.SimParams, gain_sets, tuned, cfg, ids, theta_true, nois
     adaptive_rls = jb.RLSParams(jnp.asarray(1.0), pop, prior_var / max(noise_std, 0.1)**2, jnp.full(3, 1e300))
     with_ff = lambda th: broadcast(c0, n)._replace(feedforward=jnp.asarray(th))
     out = {
-        "pic": ("pic", broadcast(c0, n)),
+        # PIC is pic_feedforward with F_ref = 0, bit for bit (tests/test_patient_control.py): one compile
+        "pic": ("pic_feedforward", with_ff(jnp.zeros((n, 3, 3)))),
         "npic_set1": ("npic", broadcast(jb.with_npic_gains(c0, gain_sets["set1"]), n)),
         "ff_population": ("pic_feedforward", with_ff(broadcast(pop, n))),
         "ff_identified": ("pic_feedforward", with_ff(feedforward_theta(ids["least_squares"], pop))),
@@ -454,23 +455,31 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
     if job == "report":
         if not summary_path.exists():
             raise JobError(f"needs {summary_path}: run `jaxbrace patient all` first")
+        if (out / "fe.json").exists():
+            summary["fe"] = json.loads((out / "fe.json").read_text())
+            save()
         from .patient_report import write_report
 
         write_report(out, summary, log=log)
         return summary
+    fe_path = out / "fe.json"  # its own file: the FE job runs apart from the population jobs
     if job == "fe":
-        raise JobError("patient fe: the FE-torso identification is not implemented (see REPORT.md)")
+        fe = run_fe(config_dir, quick=quick, log=log, out_root=out_root)
+        write_json(fe_path, fe)
+        return fe
 
     setup = jb.load_setup(config_dir)
     cfg = _tuning_cfg(config_dir)
     if seed is not None:
         cfg["patients"]["seed"] = int(seed)
-    n = n_patients or (100 if quick else int(cfg["monte_carlo"]["n_patients"]))
-    n_oe = min(n, n_output_error or (10 if quick else 100))
+    n = n_patients or (20 if quick else int(cfg["monte_carlo"]["n_patients"]))
+    n_oe = min(n, n_output_error or (2 if quick else 20))
+    n_base = min(n, 10 if quick else 200)  # PIC / NPIC: their 44 % shortfall is known (results/tuning)
+    n_var = min(n, 10 if quick else 200)
     base, scenario = setup.params, setup.scenario
     t_start = time.perf_counter()
     summary.setdefault("config", {}).update(
-        n_patients=n, n_patients_output_error=n_oe, pressure_limit_kpa=PRESSURE_LIMIT_KPA,
+        n_patients=n, n_patients_output_error=n_oe, n_patients_baselines=n_base, n_patients_variants=n_var, pressure_limit_kpa=PRESSURE_LIMIT_KPA,
         contact_area_m2=jb.CONTACT_AREA_M2, position_tol_mm=POSITION_TOL * MOVE_M * 1e3,
         force_noise_n=FORCE_NOISE_N, noise_levels=list(NOISE_LEVELS), wrong_mass_factor=WRONG_MASS_FACTOR,
         calibration_steps=CAL_STEPS, control_steps=CONTROL_STEPS, settle_steps=SETTLE_STEPS,
@@ -494,17 +503,9 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
     theta_true = true_theta(torsos)
     ids, peak, _ = identify_population(base, scenario, torsos, ref, FORCE_NOISE_N, cfg, log,
                                        methods=("least_squares", "eq40", "rls"))
-    sub = jax.tree.map(lambda a: a[:n_oe], torsos)
-    ids_oe, _, _ = identify_population(base, scenario, sub, ref, FORCE_NOISE_N, cfg, log,
-                                       methods=("least_squares", "output_error"))
     ident = ident_summary(ids, theta_true, peak)
-    ident["output_error"] = ident_summary({"output_error": ids_oe["output_error"]}, theta_true[:n_oe],
-                                          peak[:n_oe])["output_error"]
-    ident["output_error"]["least_squares_same_patients_k_rel_err_median"] = float(
-        np.median(k_errors(ids_oe["least_squares"], theta_true[:n_oe])))
     summary["identification"] = ident
     errs = {m: k_errors(ids[m], theta_true) for m in ("least_squares", "eq40", "rls")}
-    errs["output_error"] = k_errors(ids_oe["output_error"], theta_true[:n_oe])
     save_npz(out / "identification_errors.npz", **errs)
     save()
     log("identification: " + ", ".join(f"{m} median {v['k_rel_err_median']:.2e}" for m, v in ident.items()
@@ -520,7 +521,9 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         if name not in cs:
             continue
         kind, c = cs[name]
-        res = control_population(base, scenario, torsos, c, kind, FORCE_NOISE_N, log, name)
+        m = n_base if name in ("pic", "npic_set1", "npic_tuned") else n
+        cut = lambda tree: jax.tree.map(lambda a: a[:m], tree)
+        res = control_population(base, scenario, cut(torsos), cut(c), kind, FORCE_NOISE_N, log, name)
         control[name] = control_summary(res)
         hist[f"{name}_final_error_mm"] = np.max(res["final_error_mm"], -1)
         hist[f"{name}_peak_pressure_kpa"] = np.max(res["peak_pressure_kpa"], -1)
@@ -535,13 +538,14 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 
     # noise levels and a wrong torso mass
     variants = {}
-    cases = [(f"noise_{s}N", s, torsos, theta_true) for s in NOISE_LEVELS if s != FORCE_NOISE_N]
-    heavy = torsos._replace(mass=torsos.mass.at[:, :, 0].multiply(WRONG_MASS_FACTOR))
+    tv = jax.tree.map(lambda a: a[:n_var], torsos)
+    cases = [(f"noise_{s}N", s, tv, true_theta(tv)) for s in NOISE_LEVELS if s != FORCE_NOISE_N]
+    heavy = tv._replace(mass=torsos.mass.at[:, :, 0].multiply(WRONG_MASS_FACTOR))
     cases.append((f"torso_mass_x{WRONG_MASS_FACTOR:g}", FORCE_NOISE_N, heavy, true_theta(heavy)))
     for label, s, tor, th in cases:
         ids_v, peak_v, _ = identify_population(base, scenario, tor, ref, s, cfg, log, methods=("least_squares",))
         csv_ = controllers(base, setup.controller.gain_sets, None, cfg, ids_v, th, s, which=VARIANT_CONTROLLERS)
-        entry = dict(noise_std_n=s, least_squares=ident_summary(ids_v, th, peak_v)["least_squares"],
+        entry = dict(noise_std_n=s, n_patients=int(tor.stiffness.shape[0]), least_squares=ident_summary(ids_v, th, peak_v)["least_squares"],
                      calibration_peak_pressure_kpa=ident_summary(ids_v, th, peak_v)["calibration_peak_pressure_kpa"],
                      control={})
         for name in VARIANT_CONTROLLERS:
@@ -550,11 +554,28 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         variants[label] = entry
         summary["variants"] = variants
         save()
-    summary["variants"]["noise_2.0N"] = dict(noise_std_n=FORCE_NOISE_N,
+    summary["variants"]["noise_2.0N"] = dict(noise_std_n=FORCE_NOISE_N, n_patients=n,
                                              least_squares=summary["identification"]["least_squares"],
                                              control={k: control[k] for k in VARIANT_CONTROLLERS})
-    summary["fe"] = dict(status="not run", reason="the FE-torso identification (issue item 5) was not "
-                         "implemented in this round; see REPORT.md")
+    save()
+
+    # output error last (the costliest: a reverse-mode rollout per L-BFGS step per patient)
+    sub = jax.tree.map(lambda a: a[:n_oe], torsos)
+    ids_oe, _, _ = identify_population(base, scenario, sub, ref, FORCE_NOISE_N, cfg, log,
+                                       methods=("least_squares", "output_error"))
+    oe = ident_summary({"output_error": ids_oe["output_error"]}, theta_true[:n_oe], peak[:n_oe])["output_error"]
+    oe["least_squares_same_patients_k_rel_err_median"] = float(
+        np.median(k_errors(ids_oe["least_squares"], theta_true[:n_oe])))
+    oe["least_squares_same_patients_k_rel_err_p95"] = float(
+        np.percentile(k_errors(ids_oe["least_squares"], theta_true[:n_oe]), 95))
+    summary["identification"]["output_error"] = oe
+    errs["output_error"] = k_errors(ids_oe["output_error"], theta_true[:n_oe])
+    save_npz(out / "identification_errors.npz", **errs)
+    if fe_path.exists():
+        summary["fe"] = json.loads(fe_path.read_text())
+    elif "fe" not in summary:
+        summary["fe"] = dict(status="not run", reason="run `jaxbrace patient fe` (a separate job: FE closed "
+                             "loops take minutes)")
     summary["runtime_s"] = time.perf_counter() - t_start
     save()
     if job in ("mc", "all"):
@@ -562,3 +583,85 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 
         write_report(out, summary, log=log)
     return summary
+
+
+# --- 5. the FE torso -------------------------------------------------------------------------------
+
+FE_DT = 2e-3  # as `jaxbrace closed-loop`
+FE_CAL_STEPS = 200  # 0.4 s calibration
+FE_MOVE_S, FE_HOLD_S = 1.0, 1.0  # the closed-loop job's FE move
+
+
+def run_fe(config_dir=None, quick=False, log=print, out_root="results"):
+    """Identify the FE torso (all rings moving, the designed calibration, noise-free pad
+    forces as the measurement) with least squares, Eq. (40), torso RLS; then PIC and PIC
+    with the identified feedforward around it. Compared with the open-loop FE stiffness of
+    results/mujoco/fe_table3_stiffness.csv (all rings moving)."""
+    from jaxbrace import twin
+    from jaxbrace.twin import fe_torso
+
+    setup = jb.load_setup(config_dir)
+    base = setup.params
+    cfg = _tuning_cfg(config_dir)
+    brace = twin.massless_limbs(base.brace)
+    shape = fe_torso.TorsoShape(n_cross=2, n_height=4) if quick else fe_torso.TorsoShape()
+    design = design_calibration(cfg, base.torso, dt=FE_DT, n_steps=FE_CAL_STEPS)
+    ref = calibration_reference(design["amplitude_m"], min(design["duration_s"], 0.2))
+    t0 = time.perf_counter()
+    params = base._replace(brace=brace, reference=ref)
+    sc = jb.Scenario(controller="idc", n_steps=FE_CAL_STEPS, dt=FE_DT)
+    plant = jb.FEPlant(brace, FE_DT, shape=shape)
+    run = jb.run_closed_loop(plant, jb.make_controller(params, sc), FE_CAL_STEPS, params.sensors,
+                             sc.sensors, params.seed)
+    rec = jb.calibration_record(run.trajectory, FE_DT)
+    log(f"  FE calibration: {FE_CAL_STEPS} steps in {time.perf_counter() - t0:.0f} s")
+    pop = population_theta(base.torso, cfg)
+    rls_params = jb.RLSParams(jnp.asarray(1.0), pop, jnp.tile(jnp.array([1e4, 1e6, 1e8]), (3, 1)),
+                              jnp.full(3, 1e300))
+    ids = {"least_squares": jb.identify_least_squares(rec, offset=True),
+           "eq40": jb.identify_eq40(rec, brace), "rls": jb.identify_rls(rec, rls_params)}
+    ident = {m: dict(theta=np.asarray(v.theta).tolist(), stderr=np.asarray(v.stderr).tolist(),
+                     residual_std_n=np.asarray(v.noise_std).tolist(), offset_n=np.asarray(v.offset).tolist(),
+                     k_n_per_m=np.asarray(v.theta)[:, 2].tolist()) for m, v in ids.items()}
+    open_loop = None
+    table = Path(out_root) / "mujoco" / "fe_table3_stiffness.csv"
+    if table.exists():
+        import csv
+
+        with open(table) as fh:
+            rows = list(csv.DictReader(fh))
+        open_loop = dict(all_rings_k=[float(r["all_rings_k"]) for r in rows],
+                         one_ring_k=[float(r["one_ring_k"]) for r in rows])
+    # control: PIC and PIC + identified feedforward (least squares; M, C kept if positive)
+    disp = np.zeros(18)
+    disp[list(jb.X_INDICES)] = -MOVE_M
+    n = int(round((FE_MOVE_S + FE_HOLD_S) / FE_DT))
+    window = int(round(0.1 / FE_DT))
+    th = np.asarray(ids["least_squares"].theta).copy()
+    th[:, :2] = np.maximum(th[:, :2], 0.0)
+    control = {}
+    for name, kind, ff in (("pic", "pic", None), ("ff_identified", "pic_feedforward", jnp.asarray(th))):
+        c = base.controller if ff is None else base.controller._replace(feedforward=ff)
+        p = base._replace(brace=brace, controller=c, reference=jb.make_reference(disp, FE_MOVE_S))
+        scc = jb.Scenario(controller=kind, n_steps=n, dt=FE_DT)
+        t1 = time.perf_counter()
+        r = jb.run_closed_loop(jb.FEPlant(brace, FE_DT, shape=shape), jb.make_controller(p, scc), n,
+                               p.sensors, scc.sensors, p.seed)
+        tr = r.trajectory
+        err = np.asarray(tr.x_desired)[-window:] - np.asarray(tr.x)[-window:]
+        normal = np.asarray(r.extras["pad_normal_force"]) if "pad_normal_force" in r.extras else None
+        entry = dict(final_error_mm=(1e3 * np.abs(err.mean(0))).tolist(),
+                     final_error_pct=(100 * np.abs(err.mean(0)) / MOVE_M).tolist(),
+                     peak_ring_force_pressure_kpa=(np.max(np.abs(np.asarray(tr.force)), 0)
+                                                   / jb.CONTACT_AREA_M2 / 1e3).tolist(),
+                     status=jb.STATUS_NAMES[int(np.asarray(tr.status)[-1])],
+                     seconds=time.perf_counter() - t1)
+        if normal is not None:
+            entry["peak_pad_pressure_kpa"] = float(np.maximum(normal, 0).max() / fe_torso.PAD_AREA / 1e3)
+        control[name] = entry
+        log(f"  FE {name}: final error {entry['final_error_mm']} mm in {entry['seconds']:.0f} s")
+    return dict(status="done", mesh="coarse (quick)" if quick else "the twin's default", dt_s=FE_DT,
+                calibration=dict(steps=FE_CAL_STEPS, amplitude_m=float(design["amplitude_m"]),
+                                 duration_s=float(min(design["duration_s"], 0.2))),
+                identification=ident, open_loop_fe_stiffness=open_loop, control=control,
+                move_s=FE_MOVE_S, hold_s=FE_HOLD_S)

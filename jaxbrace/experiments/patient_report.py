@@ -230,11 +230,41 @@ def report_text(summary: dict, figures) -> str:
                   "population-mean feedforward keep the configured 0.5 kg; the identification estimates M "
                   "with the rest and is not biased by it.", ""]
     fe = summary.get("fe", {})
-    lines += ["## 5. FE torso", "", f"Status: {fe.get('status', 'not run')}. {fe.get('reason', '')}", ""]
+    lines += ["## 5. FE torso (MuJoCo flexcomp, `jaxbrace patient fe`)", ""]
+    if fe.get("status") == "done":
+        cal = fe["calibration"]
+        ol = fe.get("open_loop_fe_stiffness") or {}
+        lines += [f"All three rings calibrated together under the IDC ({cal['steps']} steps of {fe['dt_s'] * 1e3:g} "
+                  f"ms, cubic of {1e3 * cal['amplitude_m']:.1f} mm over {cal['duration_s']:g} s; FE mesh: "
+                  f"{fe['mesh']}); the measurement is the sum of each ring's pad contact forces, noise-free. "
+                  "Least squares here fits a force offset too (the FE torso's rest need not be the home pose).", "",
+                  "| ring | LS K^ (N/m) | LS C^ (N s/m) | LS M^ (kg) | LS residual (N) | Eq. 40 K^ (N/m) | RLS K^ (N/m) "
+                  "| open-loop FE K, all rings (N/m) | open-loop FE K, one ring (N/m) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        ls, e40, rls = (fe["identification"][m] for m in ("least_squares", "eq40", "rls"))
+        for r, ring in enumerate("BCD"):
+            lines.append(f"| {ring} | {ls['theta'][r][2]:.0f} | {ls['theta'][r][1]:.1f} | {ls['theta'][r][0]:.3g} | "
+                         f"{ls['residual_std_n'][r]:.3g} | {e40['k_n_per_m'][r]:.0f} | {rls['k_n_per_m'][r]:.0f} | "
+                         f"{ol.get('all_rings_k', ['-'] * 3)[r]} | {ol.get('one_ring_k', ['-'] * 3)[r]} |")
+        lines += ["", f"Control around the FE torso ({fe['move_s']:g} s move of -12 mm on every ring + "
+                  f"{fe['hold_s']:g} s hold), final error = |mean of x_d - x| over the last 0.1 s:", "",
+                  "| controller | final error B / C / D (mm) | peak pad pressure (kPa) | status |", "|---|---|---|---|"]
+        for name, v in fe["control"].items():
+            lines.append(f"| {CONTROLLER_LABELS.get(name, name)} | "
+                         + " / ".join(f"{e:.3f}" for e in v["final_error_mm"])
+                         + f" | {_f(v.get('peak_pad_pressure_kpa'))} | {v['status']} |")
+        lines += ["", "The FE torso is not three independent springs: pushing all rings together, the "
+                  "rings' pads share the tissue, so the per-ring x stiffness is much lower than one ring alone "
+                  "(and can be negative for a ring dragged by its neighbours); the calibration identifies "
+                  "exactly that all-rings operating point, which the open-loop FE experiment measures too. "
+                  "The output-error method needs a differentiable plant and was not run on the FE torso.", ""]
+    else:
+        lines += [f"Status: {fe.get('status', 'not run')}. {fe.get('reason', '')}", ""]
     if figures:
         lines += ["## Figures", ""] + [f"![{f}]({f})" for f in figures] + [""]
     lines += ["## Not done / limits", "",
-              "- The FE-torso identification and control (issue item 5) is not in this run.",
+              "- FE torso: one noise-free calibration, least squares / Eq. 40 / RLS only (no output error), one "
+              "controlled run per controller (no noise, no per-ring patient spread).",
               "- The calibration design optimises amplitude and duration of one cubic (the controller's "
               "reference family) on the planned motion; the chirp is compared on its Fisher information "
               "only (the controller's Reference is a cubic, so it was not run in closed loop).",
