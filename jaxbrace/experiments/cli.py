@@ -92,8 +92,11 @@ def build_parser() -> argparse.ArgumentParser:
             p.add_argument("--patients", type=positive_int, default=None,
                            help="mc: number of patients (default: tuning.toml)")
         if name == "patient":
-            p.add_argument("job", choices=PATIENT_JOBS, help="design | identify | control | mc (every "
-                           "step before it runs too) | fe | report | all")
+            p.add_argument("job", nargs="?", default="all", choices=PATIENT_JOBS,
+                           help="design | identify | control | mc (each runs the steps before it too) | "
+                           "fe | report | all (= mc; the default)")
+            p.add_argument("--resume", action="store_true", help="keep the identification and 2 N "
+                           "control results of summary.json, run the later stages")
         p.add_argument("--out", type=out_root, default=Path("results"),
                        help="root of the results tree (default: ./results)")
         p.add_argument("--config", type=config_dir, default=None,
@@ -140,7 +143,7 @@ def run(args) -> int:
         from .patient import run_patient
 
         run_patient(args.job, out_root=args.out, config_dir=args.config, quick=args.quick, seed=args.seed,
-                    log=_log)
+                    log=_log, resume=args.resume)
     elif args.command == "tune":
         from tuning.cli import run_jobs
 

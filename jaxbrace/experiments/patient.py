@@ -442,8 +442,11 @@ def _ident_json(ids, theta_true, peak):
 
 
 def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None, log=print,
-                n_patients=None, n_output_error=None):
-    """Run `job` (identify | design | control | mc | fe | report | all); writes OUT/patient/."""
+                n_patients=None, n_output_error=None, resume=False):
+    """Run `job` (identify | design | control | mc | fe | report | all); writes OUT/patient/.
+
+    resume: keep the identification and 2 N control results of summary.json (same number of
+    patients) and run only the stages after them."""
     out = Path(out_root) / "patient"
     out.mkdir(parents=True, exist_ok=True)
     summary_path = out / "summary.json"
@@ -501,46 +504,54 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 
     torsos = sample_torsos(base.torso, n, cfg)
     theta_true = true_theta(torsos)
-    ids, peak, _ = identify_population(base, scenario, torsos, ref, FORCE_NOISE_N, cfg, log,
-                                       methods=("least_squares", "eq40", "rls"))
-    ident = ident_summary(ids, theta_true, peak)
-    summary["identification"] = ident
-    errs = {m: k_errors(ids[m], theta_true) for m in ("least_squares", "eq40", "rls")}
-    save_npz(out / "identification_errors.npz", **errs)
-    save()
-    log("identification: " + ", ".join(f"{m} median {v['k_rel_err_median']:.2e}" for m, v in ident.items()
-                                        if m in METHODS))
-    if job == "identify":
-        return summary
-
-    # control at 2 N
-    tuned = _tuned_gains(out_root)
-    cs = controllers(base, setup.controller.gain_sets, tuned, cfg, ids, theta_true, FORCE_NOISE_N)
-    control, hist = {}, {}
-    for name in CONTROLLER_ORDER:
-        if name not in cs:
-            continue
-        kind, c = cs[name]
-        m = n_base if name in ("pic", "npic_set1", "npic_tuned") else n
-        cut = lambda tree: jax.tree.map(lambda a: a[:m], tree)
-        res = control_population(base, scenario, cut(torsos), cut(c), kind, FORCE_NOISE_N, log, name)
-        control[name] = control_summary(res)
-        hist[f"{name}_final_error_mm"] = np.max(res["final_error_mm"], -1)
-        hist[f"{name}_peak_pressure_kpa"] = np.max(res["peak_pressure_kpa"], -1)
-        summary["control"] = control
+    done = (resume and summary.get("config", {}).get("n_patients") == n and "control" in summary
+            and "ff_true" in summary["control"] and (out / "identification_errors.npz").exists())
+    if done:
+        log("resume: identification and control at 2 N from summary.json")
+        with np.load(out / "identification_errors.npz") as z:
+            errs = {k: z[k] for k in z.files if k != "output_error"}
+        control = summary["control"]
+    else:
+        ids, peak, _ = identify_population(base, scenario, torsos, ref, FORCE_NOISE_N, cfg, log,
+                                           methods=("least_squares", "eq40", "rls"))
+        ident = ident_summary(ids, theta_true, peak)
+        summary["identification"] = ident
+        errs = {m: k_errors(ids[m], theta_true) for m in ("least_squares", "eq40", "rls")}
+        save_npz(out / "identification_errors.npz", **errs)
         save()
-    summary["control_notes"] = dict(npic_tuned="tuned K1-K3 of results/tuning/summary.json" if tuned else
-                                    "results/tuning/summary.json not found: not run")
-    save_npz(out / "control_histograms.npz", **hist)
-    save()
-    if job == "control":
-        return summary
+        log("identification: " + ", ".join(f"{m} median {v['k_rel_err_median']:.2e}" for m, v in ident.items()
+                                            if m in METHODS))
+        if job == "identify":
+            return summary
+
+        # control at 2 N
+        tuned = _tuned_gains(out_root)
+        cs = controllers(base, setup.controller.gain_sets, tuned, cfg, ids, theta_true, FORCE_NOISE_N)
+        control, hist = {}, {}
+        for name in CONTROLLER_ORDER:
+            if name not in cs:
+                continue
+            kind, c = cs[name]
+            m = n_base if name in ("pic", "npic_set1", "npic_tuned") else n
+            cut = lambda tree: jax.tree.map(lambda a: a[:m], tree)
+            res = control_population(base, scenario, cut(torsos), cut(c), kind, FORCE_NOISE_N, log, name)
+            control[name] = control_summary(res)
+            hist[f"{name}_final_error_mm"] = np.max(res["final_error_mm"], -1)
+            hist[f"{name}_peak_pressure_kpa"] = np.max(res["peak_pressure_kpa"], -1)
+            summary["control"] = control
+            save()
+        summary["control_notes"] = dict(npic_tuned="tuned K1-K3 of results/tuning/summary.json" if tuned else
+                                        "results/tuning/summary.json not found: not run")
+        save_npz(out / "control_histograms.npz", **hist)
+        save()
+        if job == "control":
+            return summary
 
     # noise levels and a wrong torso mass
     variants = {}
     tv = jax.tree.map(lambda a: a[:n_var], torsos)
     cases = [(f"noise_{s}N", s, tv, true_theta(tv)) for s in NOISE_LEVELS if s != FORCE_NOISE_N]
-    heavy = tv._replace(mass=torsos.mass.at[:, :, 0].multiply(WRONG_MASS_FACTOR))
+    heavy = tv._replace(mass=tv.mass.at[:, :, 0].multiply(WRONG_MASS_FACTOR))
     cases.append((f"torso_mass_x{WRONG_MASS_FACTOR:g}", FORCE_NOISE_N, heavy, true_theta(heavy)))
     for label, s, tor, th in cases:
         ids_v, peak_v, _ = identify_population(base, scenario, tor, ref, s, cfg, log, methods=("least_squares",))
@@ -561,9 +572,9 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 
     # output error last (the costliest: a reverse-mode rollout per L-BFGS step per patient)
     sub = jax.tree.map(lambda a: a[:n_oe], torsos)
-    ids_oe, _, _ = identify_population(base, scenario, sub, ref, FORCE_NOISE_N, cfg, log,
-                                       methods=("least_squares", "output_error"))
-    oe = ident_summary({"output_error": ids_oe["output_error"]}, theta_true[:n_oe], peak[:n_oe])["output_error"]
+    ids_oe, peak_oe, _ = identify_population(base, scenario, sub, ref, FORCE_NOISE_N, cfg, log,
+                                             methods=("least_squares", "output_error"))
+    oe = ident_summary({"output_error": ids_oe["output_error"]}, theta_true[:n_oe], peak_oe)["output_error"]
     oe["least_squares_same_patients_k_rel_err_median"] = float(
         np.median(k_errors(ids_oe["least_squares"], theta_true[:n_oe])))
     oe["least_squares_same_patients_k_rel_err_p95"] = float(
@@ -588,7 +599,7 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 # --- 5. the FE torso -------------------------------------------------------------------------------
 
 FE_DT = 2e-3  # as `jaxbrace closed-loop`
-FE_CAL_STEPS = 200  # 0.4 s calibration
+FE_CAL_STEPS = 400  # 0.8 s calibration: the designed move and 0.5 s of hold (quasi-static K)
 FE_MOVE_S, FE_HOLD_S = 1.0, 1.0  # the closed-loop job's FE move
 
 
@@ -605,8 +616,8 @@ def run_fe(config_dir=None, quick=False, log=print, out_root="results"):
     cfg = _tuning_cfg(config_dir)
     brace = twin.massless_limbs(base.brace)
     shape = fe_torso.TorsoShape(n_cross=2, n_height=4) if quick else fe_torso.TorsoShape()
-    design = design_calibration(cfg, base.torso, dt=FE_DT, n_steps=FE_CAL_STEPS)
-    ref = calibration_reference(design["amplitude_m"], min(design["duration_s"], 0.2))
+    design = design_calibration(cfg, base.torso, dt=1e-3, n_steps=CAL_STEPS)  # the analytic design
+    ref = calibration_reference(design["amplitude_m"], design["duration_s"])
     t0 = time.perf_counter()
     params = base._replace(brace=brace, reference=ref)
     sc = jb.Scenario(controller="idc", n_steps=FE_CAL_STEPS, dt=FE_DT)
@@ -662,6 +673,6 @@ def run_fe(config_dir=None, quick=False, log=print, out_root="results"):
         log(f"  FE {name}: final error {entry['final_error_mm']} mm in {entry['seconds']:.0f} s")
     return dict(status="done", mesh="coarse (quick)" if quick else "the twin's default", dt_s=FE_DT,
                 calibration=dict(steps=FE_CAL_STEPS, amplitude_m=float(design["amplitude_m"]),
-                                 duration_s=float(min(design["duration_s"], 0.2))),
+                                 duration_s=float(design["duration_s"])),
                 identification=ident, open_loop_fe_stiffness=open_loop, control=control,
                 move_s=FE_MOVE_S, hold_s=FE_HOLD_S)

@@ -198,19 +198,33 @@ def report_text(summary: dict, figures) -> str:
                          f"{_f(v['final_error_mm_p95'])} | {v['peak_pressure_kpa_median']:.1f} / "
                          f"{v['peak_pressure_kpa_p95']:.1f} / {v['peak_pressure_kpa_max']:.1f} | "
                          f"{v['stiffness_mpe_mean']:.1f} | {v['diverged']} |")
+        g = lambda k, f="fraction_meeting": control.get(k, {}).get(f, float("nan"))
         lines += ["", "PIC and NPIC (any K1-K3) stop at K_T / (K_T + K_d) ~ 44 % of the move (results/tuning): "
-                  "no patient meets the position criterion. The feedforward F_ref = K^ x_d + C^ x_d' + M^ x_d'' "
-                  "(`pic_feedforward`) moves the rest point to e = (K_T - K^) x_d / (K_T + K_d), so the "
-                  "position criterion needs |K^ - K_T| < 4 % (K_T + K_d) ~ 250 N/m: the population mean "
-                  "(std 361 N/m) meets it for about half the patients, the paper's route's K^ (~15 % off) for "
-                  "few, the identified K^ (< 1 %) for nearly all, bounded by the same noise jitter as the "
-                  "ceiling with the true parameters. The adaptive version starts from the population mean "
-                  "and learns K^ from the therapy move itself (no separate calibration). The pressure "
-                  "criterion holds for every controller: the full 12 mm push of the stiffest patients stays "
-                  "under the limit. The K^ MPE column is the impedance loop's RLS (against K_d), as in Table "
-                  "5: with the position right, that estimator (F / e with e -> 0) no longer means the "
-                  "interaction impedance, so the paper's impedance criterion is not met by any controller "
-                  "that reaches the position.", ""]
+                  "no patient meets the position criterion (PIC and NPIC on the first "
+                  f"{c.get('n_patients_baselines', c['n_patients'])} patients only: that shortfall is known). The "
+                  "feedforward F_ref = K^ x_d + C^ x_d' + M^ x_d'' (`pic_feedforward`) moves the rest point to "
+                  "e = (K_T - K^) x_d / (K_T + K_d), so the position criterion needs |K^ - K_T| < 4 % (K_T + K_d) "
+                  f"~ 250 N/m. The population mean (K std 361 N/m) meets both criteria for {g('ff_population'):.1%} "
+                  f"of the patients, the paper's route's K^ (~15 % off) for {g('ff_eq40'):.1%}, the offline "
+                  f"least-squares K^ (< 1 % off) for {g('ff_identified'):.1%}, the adaptive version (from the "
+                  f"population mean, learning K^ during the therapy move itself, no calibration) for "
+                  f"{g('adaptive'):.1%}, and the true parameters for {g('ff_true'):.1%}.", "",
+                  "What keeps the identified and the true feedforward from 100 % is not K^ but the force noise: "
+                  "the IDC (Eq. 29) feeds the measured wrench forward, so 2 N of white noise per period drives "
+                  "the ring through the IDC's error dynamics e'' + k_d e' + k_p e = M^-1 noise (k_p = 1000 /s^2, "
+                  "k_d = 10 /s: lightly damped, zeta = 0.16, correlation time ~0.2 s). That is a position jitter "
+                  "of a few tenths of a mm (std ~ sigma sqrt(dt / (2 m^2 k_d k_p)) ~ 0.2 mm for m ~ 2 kg), which "
+                  "the 0.1 s average does not remove; the last-sample column shows it at its rawest. With the "
+                  f"true parameters the median final error is {g('ff_true', 'final_error_mm_median'):.3f} mm, "
+                  f"with the identified ones {g('ff_identified', 'final_error_mm_median'):.3f} mm: identification "
+                  "is no longer the limit, the force sensor's noise in the inner loop is (section 4). Remedies not "
+                  "tried here: low-pass the wrench that the IDC feeds forward, or damp the IDC more (k_d).", "",
+                  "The pressure criterion holds for every controller except NPIC with the tuned K1-K3, whose "
+                  "K1 ~ 0.99 sits at the edge of stability (results/tuning) and amplifies the force noise into "
+                  "large forces for some patients. The K^ MPE column is the impedance loop's RLS against K_d, as "
+                  "in Table 5: once the position is right that estimator (F / e with e -> 0) no longer means the "
+                  "interaction impedance, so the paper's impedance criterion is met by no controller that "
+                  "reaches the position.", ""]
     var = summary.get("variants", {})
     if var:
         names = ("ff_population", "ff_identified", "adaptive", "ff_true")
