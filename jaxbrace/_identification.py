@@ -244,7 +244,8 @@ def identify_output_error(record: CalibrationRecord, params, scenario, theta0, n
         updates, state = opt.update(grad, state, u, value=value, grad=grad, value_fn=loss_u)
         return optax.apply_updates(u, updates), state
 
-    u, _ = jax.lax.fori_loop(0, max_iters, body, (u0, opt.init(u0)))
+    with jax.numpy_dtype_promotion("standard"):  # optax's counters are int32
+        u, _ = jax.lax.fori_loop(0, max_iters, body, (u0, opt.init(u0)))
     theta = u * scale
     pred = lambda th: predicted_force(th.reshape(3, 3), params, scenario)
     jac = jax.jacfwd(pred)(theta.reshape(-1))  # (n, 3, 9)

@@ -145,7 +145,7 @@ def design_calibration(cfg: dict, torso: jb.Torso, dt=1e-3, n_steps=CAL_STEPS, n
     and |A| <= stroke; T in [0.1 s (3x the IDC's time constant), 0.8 window]. Compared with a near-step (T = 20 ms)
     and a chirp (0.5-5 Hz, within the IDC's bandwidth) at their largest pressure-feasible amplitudes, and the paper's
     2 s move seen through the same window."""
-    t = jnp.arange(n_steps) * dt
+    t = jnp.arange(n_steps, dtype=jnp.float64) * dt
     pc = cfg["patients"]
     stiff = jnp.array([1.4 * torso.mass[0, 0], 1.4 * torso.damping[0, 0],
                        pc["stiffness_mean"] + 2 * pc["stiffness_std"]])
@@ -170,11 +170,12 @@ def design_calibration(cfg: dict, torso: jb.Torso, dt=1e-3, n_steps=CAL_STEPS, n
     state = opt.init(u)
     vg = jax.jit(jax.value_and_grad(objective))
     history = []
-    for i in range(iters):
-        val, g = vg(u)
-        upd, state = opt.update(g, state, u)
-        u = optax.apply_updates(u, upd)
-        history.append(float(val))
+    with jax.numpy_dtype_promotion("standard"):  # optax's step count is an int32
+        for i in range(iters):
+            val, g = vg(u)
+            upd, state = opt.update(g, state, u)
+            u = optax.apply_updates(u, upd)
+            history.append(float(val))
     amp, dur = (float(a) for a in unpack(u))
     # a feasible final point: scale the amplitude back onto the limit if the penalty left it over
     sig = _cubic_signals(amp, dur, t)

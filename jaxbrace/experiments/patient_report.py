@@ -117,7 +117,7 @@ def report_text(summary: dict, figures) -> str:
              f"12 mm move) on every ring AND peak pad pressure < {c['pressure_limit_kpa']:g} kPa on every ring "
              f"(force over the {c['contact_area_m2'] * 1e4:g} cm^2 pad). The final error is |mean of x_d - x| "
              f"over the last {c['settle_steps']} periods ({c['settle_steps']} ms) of a {c['control_steps']}-step "
-             "run (2 s move + 1 s hold): with force noise the ring jitters (the IDC feeds the measured wrench "
+             f"run (the paper's 2 s move + {c['control_steps'] * 1e-3 - 2:g} s hold): with force noise the ring jitters (the IDC feeds the measured wrench "
              "forward, Eq. 29), so a single last sample mixes the steady-state error with that jitter; the "
              "last-sample fraction is in the tables too. The peak pressure is that of the true torso force "
              "(the plant's Eq. 26 wrench), not of the noisy measurement.", ""]
@@ -143,17 +143,23 @@ def report_text(summary: dict, figures) -> str:
         lines += ["", "The step (T = 20 ms) and the chirp (0.5-5 Hz, x = A (1 - cos phi) / 2) are scaled to "
                   "their largest pressure-feasible amplitude; the paper's 2 s move is seen through the same "
                   "window. The step spends its pressure budget on the damping force C x' and so gets a small "
-                  "amplitude; the chirp identifies C and M best (more velocity and acceleration) but K less "
-                  "well than the designed cubic, which reaches the largest amplitude the pressure allows and "
-                  "holds it (the K information is sum x^2). M is not identifiable (rel. stderr > 10 %) from "
-                  "any of these short, slow-for-the-mass moves except the step's fast edges: 0.5 kg x a few "
-                  "m/s^2 is below the force noise.", ""]
+                  "amplitude; the chirp identifies C best (most velocity) and the step M (its fast edges), but "
+                  "both identify K less well than the designed cubic, which reaches the largest amplitude the "
+                  "pressure allows and holds it (the K information is sum x^2). With the designed move M is not "
+                  "identifiable (rel. stderr > 10 %): 0.5 kg x a few m/s^2 is below the force noise; it does not "
+                  "matter for the feedforward (M^ x_d'' of the 2 s therapy move is ~0.01 N). The paper's 2 s "
+                  "move identifies nothing in a 0.5 s window.", ""]
     if ident:
         cal = ident.get("calibration_peak_pressure_kpa", {})
         lines += ["## 2. Identification (designed move, 2 N)", "",
                   f"Closed-loop calibration peak pad pressure (true force): max {cal.get('max', float('nan')):.1f} "
                   f"kPa, p95 {cal.get('p95', float('nan')):.1f} kPa; fraction under the limit "
-                  f"{cal.get('fraction_under_limit', float('nan')):.3f}.", "",
+                  f"{cal.get('fraction_under_limit', float('nan')):.3f}"
+                  + (" - the design's margin (90 % of the limit for a +2 std patient, on the planned motion) "
+                     "does not cover the tail of the population and the IDC's tracking overshoot with force "
+                     "noise; a larger margin or a per-patient amplitude (stop when the measured force reaches "
+                     "the limit) would." if cal.get("fraction_under_limit", 1.0) < 1.0 else ".")
+                  , "",
                   "| method | patients | K^ rel. error median | p95 | max | C^ rel. err. median | M^ rel. err. "
                   "median | stderr K^ median (N/m) | p95 of abs(K^-K)/stderr | identifiable M / C / K | corr(C,K) "
                   "median | condition median |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -173,18 +179,20 @@ def report_text(summary: dict, figures) -> str:
                   "acceleration the sampled force sensor sees) is the efficient estimator: its K^ errors match "
                   "its Fisher standard errors (p95 of |K^ - K| / stderr near 2). The online torso RLS, started "
                   "at the population mean with the population spread as prior and no forgetting, is the same "
-                  "estimate with a prior, and so slightly better. The paper's route (Eq. 40 + a straight line "
+                  "estimate with a weak prior (equal errors to 3 digits). The paper's route (Eq. 40 + a straight line "
                   "of F_x against x) is biased: the line ignores the damping force C x' of the move, which "
                   "the fit absorbs into its slope and offset; its Fisher errors (from the line's residual) "
                   "are far smaller than its real errors (p95 z >> 2), i.e. its uncertainty is not to be "
                   "trusted. The output-error fit simulates the calibration without the noise realisation, "
                   "but in the closed loop the noisy wrench is fed forward by the IDC and moves the ring; the "
-                  "simulated motion then differs from the actual one and the fit is worse than the equation "
-                  "error (it would win where the pose or rate, hence the derivatives, are noisy)."
+                  "simulated motion then differs from the actual one, so with exact encoders it is worse "
+                  "than the equation error (it would win where the pose or rate, hence the derivatives, are "
+                  "noisy)." + ("" if oe else " (The output-error run over the population did not finish "
+                  "in this run: not in the table.)")
                   + (f" It was run on the first {oe['n'] // 3} patients only (a full closed-loop rollout, "
                      f"reverse-mode L-BFGS, {c['output_error_iterations']} iterations from the least-squares "
-                     "estimate, and a forward-mode Gauss-Newton Jacobian per patient: ~5 s per patient on 2 "
-                     "shared cores); least squares on the same patients: median "
+                     "estimate, and a forward-mode Gauss-Newton Jacobian per patient: the costliest stage of the "
+                     "run by far); least squares on the same patients: median "
                      f"{_f(oe.get('least_squares_same_patients_k_rel_err_median'))}." if oe else ""), ""]
     if control:
         lines += ["## 3. Control (2 N)", "",
@@ -239,10 +247,14 @@ def report_text(summary: dict, figures) -> str:
             lines.append(f"| {k} | " + " | ".join(f"{v['control'][n]['fraction_meeting']:.3f}" for n in names)
                          + f" | {_f(v['least_squares']['k_rel_err_median'])} / "
                            f"{_f(v['least_squares']['k_rel_err_p95'])} |")
-        lines += ["", f"The wrong-mass case multiplies every patient's x torso mass by {c['wrong_mass_factor']:g} "
-                  "while the population prior, the IDC's model (torso mass unknown to it) and the "
-                  "population-mean feedforward keep the configured 0.5 kg; the identification estimates M "
-                  "with the rest and is not biased by it.", ""]
+        lines += ["", f"Noise variants and the wrong mass on the first {c.get('n_patients_variants', '-')} "
+                  f"patients (2 N: all {c['n_patients']}). The wrong-mass case multiplies every patient's x torso "
+                  f"mass by {c['wrong_mass_factor']:g} while the population prior (adaptive start, population "
+                  "feedforward) keeps the configured 0.5 kg; the IDC's model knows no torso mass in either case. "
+                  "The least-squares fit estimates M with the rest, so its K^ is not biased by the heavier torso. "
+                  "The fraction falls with the noise for every feedforward, the ceiling included, because of the "
+                  "inner-loop jitter of section 3 (it grows linearly with the noise std), not because K^ gets worse "
+                  "(the K^ errors stay far below the 9 % the position criterion tolerates).", ""]
     fe = summary.get("fe", {})
     lines += ["## 5. FE torso (MuJoCo flexcomp, `jaxbrace patient fe`)", ""]
     if fe.get("status") == "done":
@@ -268,10 +280,17 @@ def report_text(summary: dict, figures) -> str:
                          + " / ".join(f"{e:.3f}" for e in v["final_error_mm"])
                          + f" | {_f(v.get('peak_pad_pressure_kpa'))} | {v['status']} |")
         lines += ["", "The FE torso is not three independent springs: pushing all rings together, the "
-                  "rings' pads share the tissue, so the per-ring x stiffness is much lower than one ring alone "
-                  "(and can be negative for a ring dragged by its neighbours); the calibration identifies "
-                  "exactly that all-rings operating point, which the open-loop FE experiment measures too. "
-                  "The output-error method needs a differentiable plant and was not run on the FE torso.", ""]
+                  "rings' pads share the tissue, so the per-ring x stiffness with all rings pushed is much lower "
+                  "than one ring alone (and negative for ring D, dragged by its neighbours). The calibration "
+                  "(all rings, a fast 0.27 s move) identifies stiffnesses above the open-loop all-rings values "
+                  "and large effective masses: the FE torso's short-time response is stiffer than its relaxed "
+                  "one and not that of three independent mass-spring-dampers, so the per-ring model of Eq. (26) "
+                  "does not fit it well (see the residuals, against 0 for the analytic torso). Eq. (40) with its "
+                  "straight line is far off here too, and the RLS, from the population prior, between the two. "
+                  "With the identified feedforward the ring that the model fits least (D) gets worse and ring B "
+                  "better: on the FE torso a per-patient feedforward needs a model of the coupling (a 3 x 3 "
+                  "stiffness matrix) or a quasi-static calibration. The output-error method needs a "
+                  "differentiable plant and was not run on the FE torso.", ""]
     else:
         lines += [f"Status: {fe.get('status', 'not run')}. {fe.get('reason', '')}", ""]
     if figures:
