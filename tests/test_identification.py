@@ -78,6 +78,7 @@ def test_eq40_wrench_is_the_torso_force_of_each_period(calibration):
     assert np.all(np.abs(e40.theta[:, 2] / _true(p.torso)[:, 2] - 1) > 0.01)
 
 
+@pytest.mark.slow  # ~14 s of compile (the jvp of the closed-loop rollout)
 def test_output_error_loss_derivative_matches_finite_differences(calibration):
     p, sc, rec = calibration
     sc = sc._replace(n_steps=40)
