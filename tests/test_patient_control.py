@@ -91,12 +91,19 @@ def test_feedforward_kinds_need_their_parameters(setup):
         jb.simulate(params, scenario._replace(controller="pic_adaptive", n_steps=5))
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # ~4 min on 2 cores (compiles dominate)
 def test_patient_quick_command_runs(tmp_path):
+    import json
+
     from jaxbrace.experiments.cli import main
 
-    assert main(["patient", "design", "--out", str(tmp_path)]) == 0
-    assert (tmp_path / "patient" / "summary.json").exists()
+    assert main(["patient", "--quick", "--out", str(tmp_path)]) == 0
+    summary = json.loads((tmp_path / "patient" / "summary.json").read_text())
+    for method in ("least_squares", "eq40", "output_error", "rls"):
+        assert summary["identification"][method]["k_rel_err_median"] >= 0
+        assert summary["identification"][method]["k_rel_err_p95"] >= 0
+    assert 0 <= summary["control"]["ff_identified"]["fraction_meeting"] <= 1
+    assert (tmp_path / "patient" / "REPORT.md").exists()
 
 
 def test_patient_report_without_a_summary_is_one_line(tmp_path, capsys):
