@@ -77,11 +77,13 @@ nav:
       - sweep: commands/sweep.md
       - scaling: commands/scaling.md
       - reliability: commands/reliability.md
+      - patient: commands/patient.md
   - API reference:
       - Overview: api/index.md
       - Configs and types: api/configs.md
       - Kinematics and dynamics: api/dynamics.md
       - Control and estimation: api/control.md
+      - Patient identification: api/identification.md
       - Closed loop and metrics: api/simulate.md
       - Sensors and plants: api/sensors.md
       - Status, safety and faults: api/safety.md

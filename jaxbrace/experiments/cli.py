@@ -32,8 +32,12 @@ COMMANDS = {
                 "OUT/bench/scaling.json, OUT/bench/scaling.png", True, False),
     "reliability": ("probes of inputs, status, safety monitor, faults, tuning and kill-and-resume",
                     "OUT/reliability.md, OUT/reliability/", True, False),
+    "patient": ("patient identification and per-patient feedforward control (a JOB)", "OUT/patient/",
+                True, True),
 }
 STREAMED = ("mc", "sweep")  # the commands that join a multi-process job
+
+PATIENT_JOBS = ("design", "identify", "control", "mc", "fe", "report", "all")
 
 
 def _version() -> str:
@@ -153,6 +157,12 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "scaling":
             p.add_argument("--patients", type=positive_int, default=None,
                            help="patients of the big streamed job (default 100,000; --quick 400)")
+        if name == "patient":
+            p.add_argument("job", nargs="?", default="all", choices=PATIENT_JOBS,
+                           help="design | identify | control | mc (each runs the steps before it too) | "
+                           "fe | report | all (= mc; the default)")
+            p.add_argument("--resume", action="store_true", help="keep the identification and 2 N "
+                           "control results of summary.json, run the later stages")
         p.add_argument("--out", type=out_root, default=Path("results"),
                        help="root of the results tree (default: ./results)")
         p.add_argument("--config", type=config_dir, default=None,
@@ -213,6 +223,11 @@ def run(args) -> int:
 
         run_reliability(args.out, quick=args.quick, log=_log,
                         argv=[f"--out {args.out}"] + (["--quick"] if args.quick else []))
+    elif args.command == "patient":
+        from .patient import run_patient
+
+        run_patient(args.job, out_root=args.out, config_dir=args.config, quick=args.quick, seed=args.seed,
+                    log=_log, resume=args.resume)
     elif args.command == "tune":
         from tuning.cli import run_jobs
 
