@@ -64,6 +64,7 @@ nav:
       - Simulate PIC and NPIC: tutorials/01_simulate.md
       - Tune gains by gradient: tutorials/02_tune.md
       - Monte Carlo over patients: tutorials/03_monte_carlo.md
+      - Identify and control a patient: tutorials/04_patient.md
       - The MuJoCo twin and the FE torso: tutorials/05_twin.md
   - Commands:
       - Overview: commands/index.md

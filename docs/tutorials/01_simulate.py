@@ -65,7 +65,7 @@ fig.tight_layout()
 # %% [markdown]
 # The RLS regresses the measured force on the *error* $e = x_d - x$, so it converges to
 # the controller's own desired stiffness $K_d$, not the torso's $K_T$. To learn the
-# patient, regress on the pose instead: see the patient-identification job.
+# patient, regress on the pose instead: see [the patient tutorial](04_patient.md).
 #
 # Gradients run through the whole rollout; here the position error with respect to the
 # NPIC gains K1 = K2 = K3 per ring (reverse mode):
