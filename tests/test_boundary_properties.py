@@ -3,7 +3,6 @@ mutated command line either loads / parses, or is refused with a ConfigError / u
 error naming the problem; never another exception, never a NaN or infinite number in
 what loaded."""
 
-import math
 import tomllib
 
 import jax
@@ -16,6 +15,7 @@ import jaxbrace as jb
 from jaxbrace._config import (DEFAULT_BRACE, DEFAULT_CONTROLLER, DEFAULT_SAFETY, DEFAULT_SCENARIO, DEFAULT_SENSORS,
                               DEFAULT_TORSO)
 from jaxbrace.experiments.cli import build_parser
+from jaxbrace.experiments.reliability import dump_toml  # the probes' TOML writer: one copy
 from tuning import config as tuning_config
 
 LOADERS = {
@@ -31,34 +31,6 @@ SETTINGS = settings(max_examples=25, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
-def _toml_value(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        if isinstance(v, float) and math.isnan(v):
-            return "nan"
-        if isinstance(v, float) and math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f'"{k}" = {_toml_value(x)}' for k, x in v.items()) + "}"
-    raise TypeError(type(v))
-
-
-def dump_toml(data: dict) -> str:
-    """A minimal TOML writer for our configs: top-level tables of keys."""
-    lines = []
-    for section, table in data.items():
-        if not isinstance(table, dict):
-            lines.append(f'"{section}" = {_toml_value(table)}')
-            continue
-        lines.append(f'["{section}"]')
-        lines += [f'"{k}" = {_toml_value(v)}' for k, v in table.items()]
-    return "\n".join(lines) + "\n"
 
 
 scalars = st.one_of(

@@ -113,30 +113,27 @@ def plot_pad_forces(path, fer, angles):
     plt.close(fig)
 
 
-def read_convergence(path):
-    """Rows of fe_convergence.csv (written by `python -m jaxbrace.experiments.fe_convergence`), or None."""
+def _read_numeric_csv(path, text_columns):
+    """Rows of a CSV with every column but `text_columns` as float, or None if absent or empty."""
     if not os.path.exists(path):
         return None
     with open(path) as f:
         rows = list(csv.DictReader(f))
     for r in rows:
         for k, v in r.items():
-            if k != "mesh":
+            if k not in text_columns:
                 r[k] = float(v)
     return rows or None
+
+
+def read_convergence(path):
+    """Rows of fe_convergence.csv (written by `python -m jaxbrace.experiments.fe_convergence`), or None."""
+    return _read_numeric_csv(path, ("mesh",))
 
 
 def read_static_convergence(path):
     """Rows of fe_static_convergence.csv (`python -m jaxbrace.experiments.fe_static_convergence`), or None."""
-    if not os.path.exists(path):
-        return None
-    with open(path) as f:
-        rows = list(csv.DictReader(f))
-    for r in rows:
-        for k, v in r.items():
-            if k not in ("sequence", "mesh"):
-                r[k] = float(v)
-    return rows or None
+    return _read_numeric_csv(path, ("sequence", "mesh"))
 
 
 def _richardson(h, k):

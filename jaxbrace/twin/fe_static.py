@@ -29,10 +29,9 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .fe_torso import POISSON, YOUNG, TorsoShape
+from .fe_torso import POISSON, YOUNG, TorsoShape, _square_to_disc, signed_volumes, structured_torso_mesh
 
 # The Kuhn split of a hexahedron: the 6 monotone paths from corner 000 to 111 (as fe_torso).
-_PATHS = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))
 
 
 class Pad(NamedTuple):
@@ -46,51 +45,6 @@ class Pad(NamedTuple):
 
 
 # ---------------------------------------------------------------------------- meshes
-
-def _square_to_disc(x, z):
-    return x * np.sqrt(1 - z**2 / 2), z * np.sqrt(1 - x**2 / 2)
-
-
-def structured_torso_mesh(shape: TorsoShape, ux, yh, uz):
-    """Tetrahedral mesh of the elliptic cylinder on a tensor grid of 1-D node coordinates.
-
-    ux, uz: increasing node coordinates on [-1, 1] of the square (mapped square -> disc as
-    in `fe_torso.torso_mesh`); yh: increasing heights on [0, 1] (x shape.height).
-    Returns points (V, 3) m and tets (E, 4), every volume positive; with uniform
-    coordinates it equals `fe_torso.torso_mesh` (same node order and tets).
-    """
-    ux, yh, uz = (np.asarray(c, float) for c in (ux, yh, uz))
-    for name, c, lo, hi in (("ux", ux, -1.0, 1.0), ("yh", yh, 0.0, 1.0), ("uz", uz, -1.0, 1.0)):
-        if c.ndim != 1 or len(c) < 3 or np.any(np.diff(c) <= 0) or c[0] != lo or c[-1] != hi:
-            raise ValueError(f"{name} must be >= 3 increasing coordinates from {lo} to {hi}")
-    n, m, p = len(ux) - 1, len(yh) - 1, len(uz) - 1
-    ix, iy, iz = np.meshgrid(np.arange(n + 1), np.arange(m + 1), np.arange(p + 1), indexing="ij")
-    xd, zd = _square_to_disc(ux[ix], uz[iz])
-    pts = np.stack([shape.centre_x + shape.half_width * xd, shape.height * yh[iy],
-                    shape.centre_z + shape.half_depth * zd], axis=-1).reshape(-1, 3)
-    i, j, k = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(m), np.arange(p), indexing="ij"))
-    idx = lambda a, b, c: (a * (m + 1) + b) * (p + 1) + c
-    tets = []
-    for path in _PATHS:
-        c = [0, 0, 0]
-        verts = [idx(i, j, k)]
-        for axis in path:
-            c[axis] += 1
-            verts.append(idx(i + c[0], j + c[1], k + c[2]))
-        tets.append(np.stack(verts, axis=1))
-    # Hexahedron-major order, as fe_torso.torso_mesh.
-    tets = np.stack(tets, axis=1).reshape(-1, 4)
-    vol = signed_volumes(pts, tets)
-    flip = vol < 0
-    tets[flip, 2], tets[flip, 3] = tets[flip, 3].copy(), tets[flip, 2].copy()
-    return pts, tets
-
-
-def signed_volumes(pts, tets):
-    """(E,) signed tetrahedron volumes (m^3)."""
-    a, b, c, d = (pts[tets[:, r]] for r in range(4))
-    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
-
 
 def graded_coordinates(lo, hi, bands, fixed, h_fine, h_coarse, growth=0.3, scale=1.0):
     """Increasing 1-D node coordinates on [lo, hi] with target cell size (physical, m)

@@ -71,6 +71,9 @@ class FEParams(NamedTuple):
     young: float = YOUNG  # Pa (the paper's 10 kPa; varied in the E sweep)
 
 
+_PATHS = ((0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0))  # Kuhn split: monotone paths 000 -> 111
+
+
 def torso_mesh(shape: TorsoShape):
     """Tetrahedral mesh of the elliptic cylinder.
 
@@ -85,39 +88,57 @@ def torso_mesh(shape: TorsoShape):
     if min(shape.half_width, shape.half_depth, shape.height) <= 0:
         raise ValueError("torso dimensions must be positive")
     u = np.linspace(-1.0, 1.0, n + 1)
-    h = np.linspace(0.0, 1.0, m + 1)
-    ix, iy, iz = np.meshgrid(np.arange(n + 1), np.arange(m + 1), np.arange(n + 1), indexing="ij")
-    x, z = u[ix], u[iz]
-    xd, zd = x * np.sqrt(1 - z**2 / 2), z * np.sqrt(1 - x**2 / 2)
-    pts = np.stack(
-        [shape.centre_x + shape.half_width * xd, shape.height * h[iy], shape.centre_z + shape.half_depth * zd],
-        axis=-1,
-    ).reshape(-1, 3)
-    idx = lambda i, j, k: (i * (m + 1) + j) * (n + 1) + k
-    # Kuhn split: the 6 monotone paths from corner 000 to 111.
-    paths = [(0, 1, 2), (0, 2, 1), (1, 0, 2), (1, 2, 0), (2, 0, 1), (2, 1, 0)]
+    return structured_torso_mesh(shape, u, np.linspace(0.0, 1.0, m + 1), u)
+
+
+def _square_to_disc(x, z):
+    return x * np.sqrt(1 - z**2 / 2), z * np.sqrt(1 - x**2 / 2)
+
+
+def structured_torso_mesh(shape: TorsoShape, ux, yh, uz):
+    """Tetrahedral mesh of the elliptic cylinder on a tensor grid of 1-D node coordinates.
+
+    ux, uz: increasing node coordinates on [-1, 1] of the square (mapped square -> disc as
+    in `torso_mesh`); yh: increasing heights on [0, 1] (x shape.height).
+    Returns points (V, 3) m and tets (E, 4), every volume positive; with uniform
+    coordinates it is `torso_mesh` (same node order and tets).
+    """
+    ux, yh, uz = (np.asarray(c, float) for c in (ux, yh, uz))
+    for name, c, lo, hi in (("ux", ux, -1.0, 1.0), ("yh", yh, 0.0, 1.0), ("uz", uz, -1.0, 1.0)):
+        if c.ndim != 1 or len(c) < 3 or np.any(np.diff(c) <= 0) or c[0] != lo or c[-1] != hi:
+            raise ValueError(f"{name} must be >= 3 increasing coordinates from {lo} to {hi}")
+    n, m, p = len(ux) - 1, len(yh) - 1, len(uz) - 1
+    ix, iy, iz = np.meshgrid(np.arange(n + 1), np.arange(m + 1), np.arange(p + 1), indexing="ij")
+    xd, zd = _square_to_disc(ux[ix], uz[iz])
+    pts = np.stack([shape.centre_x + shape.half_width * xd, shape.height * yh[iy],
+                    shape.centre_z + shape.half_depth * zd], axis=-1).reshape(-1, 3)
+    i, j, k = (a.ravel() for a in np.meshgrid(np.arange(n), np.arange(m), np.arange(p), indexing="ij"))
+    idx = lambda a, b, c: (a * (m + 1) + b) * (p + 1) + c
     tets = []
-    for i in range(n):
-        for j in range(m):
-            for k in range(n):
-                for p in paths:
-                    c = [0, 0, 0]
-                    verts = [idx(i, j, k)]
-                    for axis in p:
-                        c[axis] += 1
-                        verts.append(idx(i + c[0], j + c[1], k + c[2]))
-                    tets.append(verts)
-    tets = np.asarray(tets)
-    a, b, c, d = (pts[tets[:, r]] for r in range(4))
-    vol = np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a)
+    for path in _PATHS:
+        c = [0, 0, 0]
+        verts = [idx(i, j, k)]
+        for axis in path:
+            c[axis] += 1
+            verts.append(idx(i + c[0], j + c[1], k + c[2]))
+        tets.append(np.stack(verts, axis=1))
+    # hexahedron-major order: the 6 tets of each hexahedron together
+    tets = np.stack(tets, axis=1).reshape(-1, 4)
+    vol = signed_volumes(pts, tets)
     flip = vol < 0
     tets[flip, 2], tets[flip, 3] = tets[flip, 3].copy(), tets[flip, 2].copy()
     return pts, tets
 
 
-def mesh_volume(pts, tets):
+def signed_volumes(pts, tets):
+    """(E,) signed tetrahedron volumes (m^3)."""
     a, b, c, d = (pts[tets[:, r]] for r in range(4))
-    return float(np.sum(np.abs(np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a))) / 6.0)
+    return np.einsum("ij,ij->i", np.cross(b - a, c - a), d - a) / 6.0
+
+
+def mesh_volume(pts, tets):
+    """Total volume of a tetrahedral mesh (m^3)."""
+    return float(np.sum(np.abs(signed_volumes(pts, tets))))
 
 
 def _surface_radius(shape: TorsoShape, phi):
