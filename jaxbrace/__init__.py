@@ -92,6 +92,7 @@ from ._types import FLAG_ESTIMATOR_PINNED as FLAG_ESTIMATOR_PINNED
 from ._types import FLAG_ESTIMATOR_UNPHYSICAL as FLAG_ESTIMATOR_UNPHYSICAL
 from ._types import FLAG_FORCE_LIMIT as FLAG_FORCE_LIMIT
 from ._types import FLAG_NAMES as FLAG_NAMES
+from ._types import combine_flags as combine_flags
 from ._types import FLAG_NONFINITE_METRIC as FLAG_NONFINITE_METRIC
 from ._types import FLAG_PRESSURE_LIMIT as FLAG_PRESSURE_LIMIT
 from ._types import FLAG_SAFETY_STOP as FLAG_SAFETY_STOP

@@ -8,7 +8,6 @@ displacement |dx_d| (12 mm) rather than by x_d(t).
 
 from typing import NamedTuple
 
-import jax
 import jax.numpy as jnp
 
 from ._control import ControllerParams
@@ -19,6 +18,7 @@ from ._types import (
     INVALID_FLAGS,
     STATUS_DIVERGED,
     Trajectory,
+    combine_flags,
 )
 
 # The RLS estimates are judged (<= 0: unphysical; trace(P) at its bound) only after this
@@ -83,8 +83,7 @@ def compute_metrics(traj: Trajectory, ctrl: ControllerParams, displacement_x) ->
 def _run_flags(traj: Trajectory, m: Metrics):
     """The run's flags: the OR of the steps' flags, the estimator's checks after the warm-up
     and whether every metric is finite."""
-    flags = jax.lax.reduce(traj.flags & ~FLAG_ESTIMATOR_PINNED, jnp.asarray(0, traj.flags.dtype),
-                           jax.lax.bitwise_or, (0,))
+    flags = combine_flags(traj.flags & ~FLAG_ESTIMATOR_PINNED)
     judged = traj.t >= ESTIMATOR_WARMUP_S  # (n,)
     unphysical = jnp.any(judged[:, None, None] & ~(traj.theta_hat > 0))
     n_pinned = jnp.sum((judged & ((traj.flags & FLAG_ESTIMATOR_PINNED) != 0)).astype(jnp.float64))

@@ -87,6 +87,18 @@ FLAG_NAMES = {FLAG_FORCE_LIMIT: "force limit", FLAG_STROKE_LIMIT: "stroke limit"
 INVALID_FLAGS = FLAG_DIVERGED | FLAG_NONFINITE_METRIC
 
 
+def combine_flags(flags, axis=0):
+    """Bitwise OR of int status flags along `axis` (e.g. over steps, or over patients).
+
+    Written as a max per bit, not a reduce with a custom OR: XLA partitions a max across
+    devices (a patient batch sharded over them), and it cannot partition the custom one.
+    """
+    flags = jnp.moveaxis(jnp.asarray(flags), axis, -1)
+    bits = jnp.asarray(sorted(FLAG_NAMES), dtype=flags.dtype)
+    present = jnp.max(flags[..., None, :] & bits[:, None], axis=-1)  # (..., n_bits): bit or 0
+    return jnp.sum(present, axis=-1)  # distinct bits: the sum is their OR
+
+
 def flag_names(flags) -> tuple:
     """The names of the bits set in an int of status flags, lowest bit first."""
     flags = int(flags)

@@ -176,3 +176,13 @@ def test_run_closed_loop_runs_the_same_monitor_and_faults(setup):
     np.testing.assert_array_equal(np.asarray(run.trajectory.flags), np.asarray(traj.flags))
     np.testing.assert_allclose(np.asarray(run.trajectory.x), np.asarray(traj.x), rtol=1e-9, atol=1e-12)
     assert _first(run.trajectory, jb.FLAG_SAFETY_STOP) is not None
+
+
+def test_combine_flags_is_the_bitwise_or_even_on_a_sharded_batch():
+    """The OR of the flags over a patient batch split across the devices (robust tuning)
+    compiles and equals numpy's (a reduce with a custom OR cannot be partitioned)."""
+    rng = np.random.default_rng(3)
+    flags = rng.integers(0, 2 * max(jb.FLAG_NAMES), size=(4, 30))
+    sharded = jb.shard_batch(jnp.asarray(flags, dtype=jnp.int64))
+    got = jax.jit(lambda f: jb.combine_flags(jax.vmap(jb.combine_flags)(f)))(sharded)
+    assert int(got) == int(np.bitwise_or.reduce(flags, axis=None))

@@ -71,7 +71,7 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         aux = {k: jnp.mean(v) for k, v in terms.items()}
         aux["n_diverged"] = jnp.sum(terms["diverged"])
         aux["n_invalid"] = jnp.sum(terms["invalid"])
-        aux["flags"] = jax.lax.reduce(flags, jnp.asarray(0, flags.dtype), jax.lax.bitwise_or, (0,))
+        aux["flags"] = jb.combine_flags(flags)
         if jax.process_count() > 1:  # every process gets the whole vector (the tuner reads it)
             per = jax.lax.with_sharding_constraint(per, jb.replicated())
         aux["loss_per_patient"] = per
