@@ -99,9 +99,16 @@ def main(argv=None) -> int:
         if unknown:
             parser.error(f"unknown tutorial(s) {unknown}; known: {sorted(known)}")
         scripts = [known[n] for n in args.names]
-    for script in scripts:
-        print(f"{script.stem} ...", file=sys.stderr, flush=True)
-        print(render(script, args.out), file=sys.stderr)
+    if len(scripts) > 1:  # each in a fresh process: JAX's device split is set before it starts
+        import subprocess
+
+        for script in scripts:
+            result = subprocess.run([sys.executable, __file__, script.stem, "--out", str(args.out)])
+            if result.returncode:
+                return result.returncode
+        return 0
+    print(f"{scripts[0].stem} ...", file=sys.stderr, flush=True)
+    print(render(scripts[0], args.out), file=sys.stderr)
     return 0
 
 
