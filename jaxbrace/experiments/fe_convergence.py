@@ -16,6 +16,7 @@ import jaxbrace as jb
 from jaxbrace.twin import fe_torso as fe
 
 from .fe_analysis import convergence_level
+from .files import write_csv
 
 COLUMNS = ("mesh", "n_vertices", "n_tets", "k_fit_T11", "k_fit_T7", "k_fit_T4",
            "k_static_T11", "k_static_T7", "k_static_T4", "runtime_s")
@@ -39,11 +40,7 @@ def run_convergence(out_root="results", levels=(3, 4, 5, 6, 7, 8), config_dir=No
         row["runtime_s"] = time.perf_counter() - t0
         rows.append(row)
         rows.sort(key=lambda r: r["n_vertices"])
-        with open(path, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=list(COLUMNS))
-            w.writeheader()
-            for r in rows:
-                w.writerow({k: (f"{r[k]:.6g}" if isinstance(r[k], float) else r[k]) for k in COLUMNS})
+        write_csv(path, rows, columns=COLUMNS)  # atomic: a killed run keeps the last complete file
         log(f"mesh {row['mesh']}: k_fit {row['k_fit_T11']:.0f} {row['k_fit_T7']:.0f} {row['k_fit_T4']:.0f} N/m "
             f"({row['runtime_s']:.0f} s)")
     return rows
