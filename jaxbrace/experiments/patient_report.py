@@ -24,10 +24,15 @@ CONTROLLER_LABELS = {"pic": "PIC (paper)", "npic_set1": "NPIC gain set 1 (paper)
                      "ff_true": "PIC + feedforward, true parameters (ceiling)"}
 
 
-def _savefig(fig, path):
+def _savefig(fig, out: Path, name: str, made: list):
+    """Write the figure atomically as out/name, close it and list it in `made`."""
+    import matplotlib.pyplot as plt
+
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=100)
-    write_bytes_atomic(path, buf.getvalue())
+    write_bytes_atomic(out / name, buf.getvalue())
+    plt.close(fig)
+    made.append(name)
 
 
 def _figures(out: Path, summary: dict):
@@ -48,9 +53,7 @@ def _figures(out: Path, summary: dict):
         ax.set_ylabel("count")
         ax.legend(fontsize=7)
         fig.tight_layout()
-        _savefig(fig, out / "identification_errors.png")
-        plt.close(fig)
-        made.append("identification_errors.png")
+        _savefig(fig, out, "identification_errors.png", made)
     p = out / "design_curves.npz"
     if p.exists():
         d = np.load(p)
@@ -65,9 +68,7 @@ def _figures(out: Path, summary: dict):
         axes[1].set_xlabel("Adam iteration")
         axes[1].set_ylabel("log var(K^) + penalty")
         fig.tight_layout()
-        _savefig(fig, out / "calibration_design.png")
-        plt.close(fig)
-        made.append("calibration_design.png")
+        _savefig(fig, out, "calibration_design.png", made)
     p = out / "control_histograms.npz"
     if p.exists():
         d = np.load(p)
@@ -84,9 +85,7 @@ def _figures(out: Path, summary: dict):
         axes[1].set_xlabel("peak pad pressure (kPa), max over rings")
         axes[0].legend(fontsize=6)
         fig.tight_layout()
-        _savefig(fig, out / "control_histograms.png")
-        plt.close(fig)
-        made.append("control_histograms.png")
+        _savefig(fig, out, "control_histograms.png", made)
     return made
 
 
