@@ -142,6 +142,7 @@ from ._simulate import guard_init as guard_init
 # The measurement boundary: sensors and plants
 from ._sensors import ChannelParams as ChannelParams
 from ._sensors import SensorLayout as SensorLayout
+from ._sensors import SensorNoise as SensorNoise
 from ._sensors import SensorParams as SensorParams
 from ._sensors import SensorState as SensorState
 from ._sensors import Signals as Signals
@@ -151,6 +152,7 @@ from ._sensors import lowpass_alpha as lowpass_alpha
 from ._sensors import sense as sense
 from ._sensors import sensor_init as sensor_init
 from ._sensors import sensor_key as sensor_key
+from ._sensors import sensor_noise as sensor_noise
 from ._loading import Sensors as Sensors
 from ._loading import load_sensors as load_sensors
 from ._loading import load_safety as load_safety

@@ -50,6 +50,18 @@ from ._types import Brace
 
 X_INDICES = (0, 6, 12)  # x coordinate of rings B, C, D in q
 
+
+def x_of(v):
+    """(..., 18) -> (..., 3): the x coordinate of each ring (q[X_INDICES]) as a strided
+    slice, which fuses with its users (an index array would be a gather every step)."""
+    return v[..., 0::6]
+
+
+def add_to_x(v, dx):
+    """(18,) v with dx (3,) added to each ring's x (v.at[X_INDICES].add(dx)) as one
+    elementwise add, instead of a scatter."""
+    return v + (dx[:, None] * jnp.eye(1, 6, dtype=dx.dtype)).reshape(18)
+
 CONTROLLERS = ("idc", "pic", "pic_force", "npic", "pic_feedforward", "pic_adaptive")
 
 
@@ -214,17 +226,16 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
     """
     p, ref, dt = ctrl.params, ctrl.reference, ctrl.dt
     q, qd, wrench = measurement
-    x_idx = jnp.asarray(X_INDICES)
     t = jnp.asarray(k, dtype=jnp.float64) * dt
     q_d, qd_d, qdd_d = cubic_trajectory(ref.displacement, ref.move_duration, t)
     qdd_prev = (qd - cstate.qd_prev) / dt
-    force = wrench[x_idx]
+    force = x_of(wrench)
 
     # 1. regressor
-    e = q_d[x_idx] - q[x_idx]
-    e_dot = qd_d[x_idx] - qd[x_idx]
+    e = x_of(q_d) - x_of(q)
+    e_dot = x_of(qd_d) - x_of(qd)
     if ctrl.acceleration_source == "model":
-        e_ddot = qdd_d[x_idx] - qdd_prev[x_idx]
+        e_ddot = x_of(qdd_d) - x_of(qdd_prev)
     else:
         e_ddot = (e_dot - cstate.e_dot_prev) / dt
     phi = jnp.stack([e_ddot, e_dot, e], axis=-1)
@@ -242,18 +253,18 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
             shape = jnp.clip(t / ref.move_duration, 0.0, 1.0)
             force_in = force - p.force_reference * (3 * shape**2 - 2 * shape**3)
         elif ctrl.kind == "pic_feedforward":
-            force_in = force - feedforward_force(p.feedforward, q_d[x_idx], qd_d[x_idx], qdd_d[x_idx])
+            force_in = force - feedforward_force(p.feedforward, x_of(q_d), x_of(qd_d), x_of(qdd_d))
         elif ctrl.kind == "pic_adaptive":
             # torso-side regressor on the actual pose (rest at x = 0): F = [M, C, K] . [x'', x', x]
-            phi_t = jnp.stack([qdd_prev[x_idx], qd[x_idx], q[x_idx]], axis=-1)
+            phi_t = jnp.stack([x_of(qdd_prev), x_of(qd), x_of(q)], axis=-1)
             torso_rls = rls_update(p.feedforward_rls, cstate.torso_rls, phi_t, force)
-            force_in = force - feedforward_force(torso_rls.theta, q_d[x_idx], qd_d[x_idx], qdd_d[x_idx])
+            force_in = force - feedforward_force(torso_rls.theta, x_of(q_d), x_of(qd_d), x_of(qdd_d))
         else:  # npic
             force_in = npic_desired_force(p, rls.theta, e, e_dot, e_ddot, force)
         admittance, ev_ddot = admittance_step(p, cstate.admittance, force_in, dt)
-        q_ref = q_d.at[x_idx].add(-cstate.admittance.error)
-        qd_ref = qd_d.at[x_idx].add(-cstate.admittance.error_rate)
-        qdd_ref = qdd_d.at[x_idx].add(-ev_ddot)
+        q_ref = add_to_x(q_d, -cstate.admittance.error)
+        qd_ref = add_to_x(qd_d, -cstate.admittance.error_rate)
+        qdd_ref = add_to_x(qdd_d, -ev_ddot)
 
     # 4. inner loop on the controller's own model; a known torso mass joins the inertia and
     # its (one period late) inertial force leaves the fed-forward measurement
@@ -262,7 +273,7 @@ def controller_step(ctrl: Controller, cstate: ControllerState, measurement: Sign
     f_tau = idc_generalized_force(p, terms.mass + jnp.diag(m_t), terms.bias, q, qd, q_ref, qd_ref,
                                   qdd_ref, wrench - m_t * qdd_prev)
     tau = actuator_forces_from_terms(terms, f_tau)
-    command = Command(tau=tau, terms=terms, x_desired=q_d[x_idx], x_virtual=q_ref[x_idx],
+    command = Command(tau=tau, terms=terms, x_desired=x_of(q_d), x_virtual=x_of(q_ref),
                       force=force, theta_hat=rls.theta)
     torso_state = torso_rls if ctrl.kind == "pic_adaptive" else cstate.torso_rls
     return command, ControllerState(qd, e_dot, admittance, rls, torso_state)

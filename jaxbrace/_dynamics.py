@@ -23,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from ._kinematics import leg_geometry, ring_poses
+from ._linalg import mv
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -257,8 +258,8 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     thetas, theta_dot = q6[:, 3:], qd6[:, 3:]
     rot = rotation_matrix(thetas)  # (3, 3, 3) rings B, C, D
     jl, jl_dot = jax.jvp(left_jacobian, (thetas,), (theta_dot,))
-    omega = jnp.einsum("kij,kj->ki", jl, theta_dot)
-    alpha = jnp.einsum("kij,kj->ki", jl_dot, theta_dot)
+    omega = mv(jl, theta_dot)
+    alpha = mv(jl_dot, theta_dot)
     zero3 = jnp.zeros((1, 3), dtype)
 
     # Bodies 0..3 (0 = fixed ring A); SGP k joins body k (base) and k + 1 (top).
@@ -328,10 +329,10 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     # Rings: translational m, rotational J_l^T I_w J_l; bias -m g and J_l^T (I_w alpha + w x I_w w).
     inertia_w = rot @ brace.ring_inertia @ jnp.swapaxes(rot, -1, -2)
     rot_mass = jnp.swapaxes(jl, -1, -2) @ inertia_w @ jl
-    i_w = jnp.einsum("kij,kj->ki", inertia_w, omega)
-    moment = jnp.einsum("kij,kj->ki", inertia_w, alpha) + _cross(omega, i_w)
+    i_w = mv(inertia_w, omega)
+    moment = mv(inertia_w, alpha) + _cross(omega, i_w)
     ring_bias = jnp.concatenate(
-        [-brace.ring_mass[:, None] * gvec, jnp.einsum("kji,kj->ki", jl, moment)], axis=-1)
+        [-brace.ring_mass[:, None] * gvec, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1)
     ring_blocks = jnp.zeros((3, 6, 6), dtype).at[:, :3, :3].set(
         brace.ring_mass[:, None, None] * eye).at[:, 3:, 3:].set(rot_mass)
 

@@ -107,9 +107,23 @@ def solve_spd(a, b):
 # checkpointing work like on any jnp code).
 
 
+UNROLL_MAX = 6  # contractions up to this length are written as multiply-adds
+
+
 def mv(a, x):
-    """(..., n, k) @ (..., k) -> (..., n)."""
-    return jnp.einsum("...ij,...j->...i", a, x)
+    """(..., n, k) @ (..., k) -> (..., n).
+
+    For k <= UNROLL_MAX as k elementwise multiply-adds: XLA fuses them with their
+    neighbours, where a dot would be one more operation to launch per step (CPU) and a
+    batch of tiny matrix products under vmap.
+    """
+    k = a.shape[-1]
+    if k > UNROLL_MAX:
+        return jnp.einsum("...ij,...j->...i", a, x)
+    out = a[..., 0] * x[..., None, 0]
+    for j in range(1, k):
+        out = out + a[..., j] * x[..., None, j]
+    return out
 
 
 def mm(a, b):
@@ -140,7 +154,7 @@ def gauss_jordan(a, b, pivoting: bool = True):
         if pivoting and j < n - 1:
             candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
             pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
-            row_p = jnp.einsum("...i,...ij->...j", pick, m)
+            row_p = mv(jnp.swapaxes(m, -1, -2), pick)  # the picked row
             m = m + (e_j - pick)[..., :, None] * (row_p - m[..., j, :])[..., None, :]
         pivot_row = m[..., j, :] / m[..., j, j][..., None]
         # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.

@@ -16,6 +16,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from ._linalg import mv
+
 
 class RLSParams(NamedTuple):
     """Array leaves: differentiable and vmappable."""
@@ -42,7 +44,7 @@ def rls_init(params: RLSParams) -> RLSState:
 def rls_update(params: RLSParams, state: RLSState, phi, force) -> RLSState:
     """One step. phi (R, 3) regressors [e'', e', e], force (R,) measured force."""
     lam = params.forgetting
-    p_phi = jnp.einsum("rij,rj->ri", state.covariance, phi)
+    p_phi = mv(state.covariance, phi)
     denom = lam + jnp.sum(phi * p_phi, axis=-1)
     gain = p_phi / denom[:, None]  # L_k
     innovation = force - jnp.sum(phi * state.theta, axis=-1)

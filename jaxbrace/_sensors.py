@@ -9,8 +9,12 @@ measures. Each channel (pose, velocity, wrench) runs the same chain, per compone
     sample  = last delivered value if the sample is lost    dropout, hold last value
     out     = out + alpha (sample - out)                    first-order low-pass (alpha = 1: off)
 
-noise ~ N(0, noise_std^2) per component, drawn from `fold_in(PRNGKey(seed), k)`; a lost
-sample (probability `dropout` per channel and period) keeps the previous value. Every
+noise ~ N(0, noise_std^2) per component; a lost sample (probability `dropout` per channel
+and period) keeps the previous value. The random draws of period k come from
+`fold_in(PRNGKey(seed), k)` and depend on nothing else, so they are drawn apart from the
+chain (`sensor_noise`): a rollout draws them for a block of periods in one vectorised call
+(the same numbers, bit for bit, as one call per period) instead of a few small PRNG
+operations inside every step. Every
 setting except the latency is an array leaf (differentiable: the quantiser passes the
 gradient straight through; vmappable). The latency is a buffer length and so static
 (`SensorLayout`), as is `exact_state`: the pose and velocity are then passed through
@@ -97,9 +101,36 @@ def lowpass_alpha(cutoff_hz: float, dt: float) -> float:
     return dt / (dt + tau)
 
 
-def _transduce(p: ChannelParams, truth, key):
-    """Bias, noise, saturation and quantisation of one channel's (18,) sample."""
-    x = truth + p.bias + p.noise_std * jax.random.normal(key, truth.shape, dtype=truth.dtype)
+class SensorNoise(NamedTuple):
+    """The random draws of one period (`sensor_noise`), per channel (pose, velocity, wrench)."""
+
+    normal: jnp.ndarray  # (3, 18) standard normal draws, scaled by each channel's noise_std
+    uniform: jnp.ndarray  # (3,) uniform [0, 1) draws, compared with each channel's dropout
+
+
+def sensor_noise(layout: SensorLayout, seed, k) -> SensorNoise:
+    """The random draws of period k for the noise seed `seed` (uint32 array or int).
+
+    From `sensor_key(seed, k)`: one key per channel, each split into a noise key (18 normals)
+    and a dropout key (one uniform). Channels that `layout.exact_state` passes through draw
+    nothing (zeros). Vectorise over k with jax.vmap to draw a block of periods at once.
+    """
+    keys = jax.random.split(sensor_key(seed, k), 3)
+    normals, uniforms = [], []
+    for i, name in enumerate(CHANNELS):
+        if layout.exact_state and name != "wrench":
+            normals.append(jnp.zeros(18, jnp.float64)), uniforms.append(jnp.zeros((), jnp.float64))
+            continue
+        k_noise, k_drop = jax.random.split(keys[i])
+        normals.append(jax.random.normal(k_noise, (18,), dtype=jnp.float64))
+        uniforms.append(jax.random.uniform(k_drop, dtype=jnp.float64))
+    return SensorNoise(jnp.stack(normals), jnp.stack(uniforms))
+
+
+def _transduce(p: ChannelParams, truth, normal):
+    """Bias, noise (`normal`: (18,) standard normal draws), saturation and quantisation of
+    one channel's (18,) sample."""
+    x = truth + p.bias + p.noise_std * normal
     x = jnp.clip(x, -p.saturation, p.saturation)
     on = p.quantum > 0
     step = jnp.where(on, p.quantum, 1.0)
@@ -108,15 +139,14 @@ def _transduce(p: ChannelParams, truth, key):
     return jnp.where(on, x + jax.lax.stop_gradient(rounded - x), x)
 
 
-def _channel(p: ChannelParams, buf, held, filtered, truth, key):
+def _channel(p: ChannelParams, buf, held, filtered, truth, normal, uniform):
     """One period of one channel: returns (output, buffer, held, filtered)."""
-    k_noise, k_drop = jax.random.split(key)
-    raw = _transduce(p, truth, k_noise)
+    raw = _transduce(p, truth, normal)
     if buf.shape[0]:  # latency: deliver the oldest, push the newest
         late, buf = buf[0], jnp.concatenate([buf[1:], raw[None]])
     else:
         late = raw
-    lost = jax.random.uniform(k_drop, dtype=truth.dtype) < p.dropout
+    lost = uniform < p.dropout
     sample = jnp.where(lost, held, late)
     out = filtered + p.filter_alpha * (sample - filtered)
     return out, buf, sample, out
@@ -129,19 +159,19 @@ def sensor_init(layout: SensorLayout, truth: Signals) -> SensorState:
     return SensorState(delay=bufs, held=truth, filtered=truth)
 
 
-def sense(params: SensorParams, layout: SensorLayout, state: SensorState, truth: Signals, key):
+def sense(params: SensorParams, layout: SensorLayout, state: SensorState, truth: Signals,
+          noise: SensorNoise):
     """One period: the measurement of `truth` (Signals) and the new SensorState.
 
-    key: a PRNG key for this period (noise and dropout); `sensor_key(seed, k)`.
+    noise: this period's random draws, `sensor_noise(layout, seed, k)`.
     """
-    keys = jax.random.split(key, 3)
     outs, bufs, helds, filts = [], [], [], []
     for i, name in enumerate(CHANNELS):
         if layout.exact_state and name != "wrench":
             out, buf, held, filt = truth[i], state.delay[i], truth[i], truth[i]
         else:
             out, buf, held, filt = _channel(getattr(params, name), state.delay[i], state.held[i],
-                                            state.filtered[i], truth[i], keys[i])
+                                            state.filtered[i], truth[i], noise.normal[i], noise.uniform[i])
         outs.append(out), bufs.append(buf), helds.append(held), filts.append(filt)
     return Signals(*outs), SensorState(tuple(bufs), Signals(*helds), Signals(*filts))
 

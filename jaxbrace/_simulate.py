@@ -49,12 +49,14 @@ from ._control import (
     ControllerState,
     controller_init,
     controller_step,
+    x_of,
 )
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
 from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
-from ._sensors import SensorLayout, SensorParams, SensorState, Signals, sense, sensor_init, sensor_key
+from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
+                       sensor_noise)
 from ._safety import CONTACT_AREA_M2, DEFAULT_MAX_PRESSURE_KPA, SafetyParams, SafetyState, safety_init, safety_update
 from ._trajectory import Reference, check_reference
 from ._types import (
@@ -152,14 +154,18 @@ def make_controller(params: SimParams, scenario: Scenario) -> Controller:
 def control_period(ctrl: Controller, sensors: SensorParams, layout: SensorLayout, seed,
                    sstate: SensorState, cstate: ControllerState, truth: Signals, k,
                    safety: SafetyParams | None = None, faults: Faults | None = None,
-                   guard: GuardState | None = None):
+                   guard: GuardState | None = None, noise: SensorNoise | None = None):
     """Sensors, (sensor faults,) controller, (safety monitor, actuator faults) for period k.
+
+    noise: the sensors' draws of period k, `sensor_noise(layout, seed, k)` (None: drawn here).
 
     Returns (Command, measurement, SensorState, ControllerState), and the new GuardState
     as a fifth element when `guard` (from `guard_init`) is given; Command.tau is the force
     that reaches the plant. The one code path of `simulate` and of `run_closed_loop`.
     """
-    measurement, sstate = sense(sensors, layout, sstate, truth, sensor_key(seed, k))
+    if noise is None:
+        noise = sensor_noise(layout, seed, k)
+    measurement, sstate = sense(sensors, layout, sstate, truth, noise)
     if guard is None:
         command, cstate = controller_step(ctrl, cstate, measurement, k)
         return command, measurement, sstate, cstate
@@ -190,10 +196,12 @@ def control_init(ctrl: Controller, layout: SensorLayout, truth0: Signals):
     return sstate, controller_init(ctrl, sstate.filtered)  # what the sensors last gave
 
 
-def _status(brace, q, tau, mech_new, status_prev, wrench=None, max_pressure_kpa=DEFAULT_MAX_PRESSURE_KPA):
+def _status(brace, q, tau, mech_new, status_prev, wrench=None, max_pressure_kpa=DEFAULT_MAX_PRESSURE_KPA,
+            lengths=None):
     """Status bookkeeping of one step: (diverged, status, stroke, max |tau|, flags, pressure).
 
-    q, tau: the step's pose and actuator forces; mech_new: the state after it; wrench (18,)
+    q, tau: the step's pose and actuator forces; lengths: the leg lengths at q when the
+    caller has them (None: computed); mech_new: the state after it; wrench (18,)
     the plant's interaction wrench at q (pressure = max over rings of |F_x| / contact area,
     kPa; None: 0). flags: the FLAG_* bits of this step (force, stroke, pressure, diverged)."""
     finite = jnp.all(jnp.isfinite(mech_new.q)) & jnp.all(jnp.isfinite(mech_new.qd))
@@ -201,13 +209,13 @@ def _status(brace, q, tau, mech_new, status_prev, wrench=None, max_pressure_kpa=
     sane = (jnp.max(jnp.abs(q_rings[:, :3])) < _MAX_TRANSLATION) & (
         jnp.max(jnp.abs(q_rings[:, 3:])) < _MAX_ROTATION)
     diverged = ~(finite & sane) | (status_prev == STATUS_DIVERGED)
-    stroke = jnp.max(jnp.abs(leg_lengths(brace, q) - brace.home_lengths))
+    stroke = jnp.max(jnp.abs((leg_lengths(brace, q) if lengths is None else lengths) - brace.home_lengths))
     tau_abs = jnp.max(jnp.abs(tau))
     over_limit = (stroke > jnp.min(brace.stroke)) | (tau_abs > jnp.min(brace.max_force))
     status = jnp.where(diverged, STATUS_DIVERGED,
                        jnp.maximum(status_prev, jnp.where(over_limit, STATUS_LIMIT, STATUS_OK)))
     pressure = (jnp.asarray(0.0) if wrench is None else
-                jnp.max(jnp.abs(jnp.asarray(wrench)[jnp.asarray(X_INDICES)])) / CONTACT_AREA_M2 / 1e3)
+                jnp.max(jnp.abs(x_of(jnp.asarray(wrench)))) / CONTACT_AREA_M2 / 1e3)
     flags = (jnp.where(tau_abs > jnp.min(brace.max_force), FLAG_FORCE_LIMIT, 0)
              | jnp.where(stroke > jnp.min(brace.stroke), FLAG_STROKE_LIMIT, 0)
              | jnp.where(pressure > max_pressure_kpa, FLAG_PRESSURE_LIMIT, 0)
@@ -227,13 +235,15 @@ def max_pressure_kpa(params: SimParams):
     return DEFAULT_MAX_PRESSURE_KPA if params.safety is None else params.safety.max_pressure_kpa
 
 
-def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
+def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k, noise: SensorNoise | None = None):
     """One period of the closed loop of `simulate` (sensors, controller, plant, status):
-    returns (LoopState, Trajectory record). The scan body; public for profiling."""
+    returns (LoopState, Trajectory record). The scan body; public for profiling.
+    noise: the sensors' draws of period k (None: drawn here, `sensor_noise`)."""
     ctrl = make_controller(params, scenario)
     q, qd = carry.plant.mech
     out = control_period(ctrl, params.sensors, scenario.sensors, params.seed, carry.sensors,
-                         carry.controller, carry.truth, k, params.safety, params.faults, carry.guard)
+                         carry.controller, carry.truth, k, params.safety, params.faults, carry.guard,
+                         noise)
     command, _, sstate, cstate = out[:4]
     guard = out[4] if carry.guard is not None else None
     tau = command.tau
@@ -242,7 +252,8 @@ def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
     pstate, truth, qdd = jax_plant_step(params.brace, params.torso, carry.plant, tau, scenario.dt,
                                         scenario.integrator, command.terms if shared else None)
     diverged, status, stroke, tau_abs, flags, pressure = _status(
-        params.brace, q, tau, pstate.mech, carry.status, carry.truth.wrench, max_pressure_kpa(params))
+        params.brace, q, tau, pstate.mech, carry.status, carry.truth.wrench, max_pressure_kpa(params),
+        command.terms.lengths if shared else None)
     flags = flags | _pinned_flag(params.controller, cstate)
     if guard is not None:
         flags = flags | guard.flags
@@ -253,7 +264,7 @@ def loop_step(params: SimParams, scenario: Scenario, carry: LoopState, k):
     new_carry = keep(LoopState(pstate, truth, sstate, cstate, status, guard), carry)._replace(status=status)
     record = Trajectory(
         t=jnp.asarray(k, dtype=jnp.float64) * scenario.dt,
-        x=q[jnp.asarray(X_INDICES)],
+        x=x_of(q),
         x_desired=command.x_desired,
         x_virtual=command.x_virtual,
         force=command.force,
@@ -282,13 +293,27 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     _check_scenario(scenario)
     check_reference(params.reference)
 
-    def body(carry, k):
-        return loop_step(params, scenario, carry, k)
+    def step(carry, k_noise):
+        return loop_step(params, scenario, carry, *k_noise)
 
     if scenario.remat:
-        body = jax.checkpoint(body)
-    _, traj = jax.lax.scan(body, loop_init(params, scenario), jnp.arange(scenario.n_steps))
-    return traj
+        step = jax.checkpoint(step)
+
+    def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
+        noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
+        return jax.lax.scan(step, carry, (ks, noise))
+
+    n, size = scenario.n_steps, _noise_block(scenario.n_steps)
+    _, traj = jax.lax.scan(block, loop_init(params, scenario), jnp.arange(n).reshape(n // size, size))
+    return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), traj)
+
+
+NOISE_BLOCK_MAX = 100  # periods whose sensor draws are made in one call (memory: 0.5 kB each)
+
+
+def _noise_block(n_steps: int) -> int:
+    """The block length: the largest divisor of n_steps up to NOISE_BLOCK_MAX (static)."""
+    return max(b for b in range(1, min(n_steps, NOISE_BLOCK_MAX) + 1) if n_steps % b == 0)
 
 
 def simulate(params: SimParams, scenario: Scenario):

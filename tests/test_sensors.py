@@ -56,7 +56,7 @@ def _run_sensor(channel: jb.ChannelParams, layout: jb.SensorLayout, truths, seed
     state = jb.sensor_init(layout, truths[0])
     out = []
     for k, truth in enumerate(truths):
-        m, state = _SENSE(sensors, layout, state, truth, jb.sensor_key(seed, k))
+        m, state = _SENSE(sensors, layout, state, truth, jb.sensor_noise(layout, seed, k))
         out.append(np.asarray(m.wrench))
     return np.stack(out)
 
@@ -103,7 +103,7 @@ def test_bias_saturation_quantisation_and_filter():
     # the quantiser passes gradients straight through
     g = jax.grad(lambda x: jb.sense(jb.ideal_sensors()._replace(wrench=ch._replace(quantum=jnp.full(18, 0.25))),
                                     jb.SensorLayout(), jb.sensor_init(jb.SensorLayout(), truths[0]),
-                                    truths[0]._replace(wrench=x), jb.sensor_key(0, 0))[0].wrench.sum())(truths[1].wrench)
+                                    truths[0]._replace(wrench=x), jb.sensor_noise(jb.SensorLayout(), 0, 0))[0].wrench.sum())(truths[1].wrench)
     np.testing.assert_allclose(g, np.ones(18))
 
 
@@ -155,3 +155,17 @@ def test_fe_torso_closed_loop_runs_and_measures_the_pads():
     assert np.all(np.asarray(tr.x[-1]) < -1e-3)  # every ring moved towards -x
     pads_x = run.extras["pad_force"].reshape(n, 3, 6, 3).sum(axis=2)[..., 0]
     np.testing.assert_allclose(np.asarray(tr.force), -pads_x, rtol=1e-12, atol=1e-12)
+
+
+def test_block_drawn_sensor_noise_equals_per_period_draws():
+    """simulate draws a block of periods' noise at once (vmap); it must be the numbers
+    that one call per period gives (run_closed_loop), bit for bit."""
+    layout = jb.SensorLayout(exact_state=False)
+    ks = jnp.arange(37, 37 + 50)
+    block = jax.jit(jax.vmap(lambda k: jb.sensor_noise(layout, 5, k)))(ks)
+    for i in (0, 17, 49):
+        one = jb.sensor_noise(layout, 5, ks[i])
+        np.testing.assert_array_equal(block.normal[i], one.normal)
+        np.testing.assert_array_equal(block.uniform[i], one.uniform)
+    exact = jb.sensor_noise(jb.SensorLayout(), 5, 3)  # pose and velocity pass through: no draws
+    assert not np.any(exact.normal[:2]) and np.any(exact.normal[2])
