@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from ._kinematics import leg_geometry, ring_poses
-from ._linalg import mv
+from ._linalg import mm, mv
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -268,8 +268,8 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     omega4 = jnp.concatenate([zero3, omega])
     alpha4 = jnp.concatenate([zero3, alpha])
     rot4 = jnp.concatenate([jnp.eye(3, dtype=dtype)[None], rot])
-    arm_a = jnp.einsum("kij,klj->kli", rot4[:3], brace.lower_points)  # (3, 6, 3)
-    arm_b = jnp.einsum("kij,klj->kli", rot4[1:], brace.upper_points)
+    arm_a = mv(rot4[:3, None], brace.lower_points)  # (3, 6, 3)
+    arm_b = mv(rot4[1:, None], brace.upper_points)
 
     def point_motion(arm, k):
         w, al = omega4[k][:, None], alpha4[k][:, None]
@@ -297,13 +297,13 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     jl4 = jnp.concatenate([jnp.zeros((1, 3, 3), dtype), jl])
 
     def point_jac(arm, jl_body):
-        ang = -skew(arm) @ jl_body[:, None]  # (3, 6, 3, 3)
+        ang = -mm(skew(arm), jl_body[:, None])  # (3, 6, 3, 3)
         return jnp.concatenate([jnp.broadcast_to(eye, ang.shape), ang], axis=-1)
 
     ja = point_jac(arm_a, jl4[:3]).at[0].set(0.0).reshape(18, 3, 6)  # SGP 1 base: ring A
     jb = point_jac(arm_b, jl4[1:]).reshape(18, 3, 6)
     proj = (eye - s[:, :, None] * s[:, None, :]) * inv_l[:, :, None]
-    jac_s = jnp.concatenate([-proj @ ja, proj @ jb], axis=-1)  # (18, 3, 12)
+    jac_s = jnp.concatenate([-mm(proj, ja), mm(proj, jb)], axis=-1)  # (18, 3, 12)
     zeros = jnp.zeros_like(ja)
     jac_cyl = jnp.concatenate([ja, zeros], axis=-1) + brace.cylinder_com[:, None, None] * jac_s
     jac_pis = jnp.concatenate([zeros, jb], axis=-1) - brace.piston_com[:, None, None] * jac_s
@@ -327,8 +327,8 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     per_sgp_gen = leg_gen.reshape(3, 6, 12).sum(axis=1)  # (3, 12)
 
     # Rings: translational m, rotational J_l^T I_w J_l; bias -m g and J_l^T (I_w alpha + w x I_w w).
-    inertia_w = rot @ brace.ring_inertia @ jnp.swapaxes(rot, -1, -2)
-    rot_mass = jnp.swapaxes(jl, -1, -2) @ inertia_w @ jl
+    inertia_w = mm(mm(rot, brace.ring_inertia), jnp.swapaxes(rot, -1, -2))
+    rot_mass = mm(mm(jnp.swapaxes(jl, -1, -2), inertia_w), jl)
     i_w = mv(inertia_w, omega)
     moment = mv(inertia_w, alpha) + _cross(omega, i_w)
     ring_bias = jnp.concatenate(
@@ -350,7 +350,7 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     bias = (ring_bias + per_sgp_gen[:, 6:]
             + jnp.concatenate([per_sgp_gen[1:, :6], jnp.zeros((1, 6), dtype)])).reshape(18)
     rows_j = jnp.concatenate(
-        [-jnp.einsum("li,lij->lj", s, ja), jnp.einsum("li,lij->lj", s, jb)], axis=-1
+        [-mv(jnp.swapaxes(ja, -1, -2), s), mv(jnp.swapaxes(jb, -1, -2), s)], axis=-1
     ).reshape(3, 6, 12)
     jj = rows_j[:, :, 6:]  # over the top ring
     jsub = rows_j[1:, :, :6]  # SGP k+1 over its base ring k

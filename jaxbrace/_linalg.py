@@ -127,8 +127,14 @@ def mv(a, x):
 
 
 def mm(a, b):
-    """(..., n, k) @ (..., k, m) -> (..., n, m)."""
-    return jnp.matmul(a, b)
+    """(..., n, k) @ (..., k, m) -> (..., n, m); for k <= UNROLL_MAX as k multiply-adds (see mv)."""
+    k = a.shape[-1]
+    if k > UNROLL_MAX:
+        return jnp.matmul(a, b)
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, k):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out
 
 
 def gauss_jordan(a, b, pivoting: bool = True):

@@ -45,12 +45,19 @@ def _rodrigues_coefficients(theta):
     )
 
 
+def _skew_squared(theta):
+    """skew(theta) @ skew(theta) = theta theta^T - |theta|^2 I, elementwise (no matrix product)."""
+    outer = theta[..., :, None] * theta[..., None, :]
+    eye = jnp.eye(3, dtype=theta.dtype)
+    return outer - jnp.sum(theta * theta, axis=-1)[..., None, None] * eye
+
+
 def rotation_matrix(theta):
     """Rotation vector (..., 3) -> rotation matrix (..., 3, 3), R = exp(skew(theta))."""
     a, b, _ = _rodrigues_coefficients(theta)
     k = skew(theta)
     eye = jnp.eye(3, dtype=theta.dtype)
-    return eye + a[..., None, None] * k + b[..., None, None] * (k @ k)
+    return eye + a[..., None, None] * k + b[..., None, None] * _skew_squared(theta)
 
 
 def left_jacobian(theta):
@@ -61,4 +68,4 @@ def left_jacobian(theta):
     _, b, c = _rodrigues_coefficients(theta)
     k = skew(theta)
     eye = jnp.eye(3, dtype=theta.dtype)
-    return eye + b[..., None, None] * k + c[..., None, None] * (k @ k)
+    return eye + b[..., None, None] * k + c[..., None, None] * _skew_squared(theta)

@@ -91,6 +91,53 @@ def test_two_processes_on_loopback_equal_one_process(reference, tmp_path):
     _assert_same_rows(_table(tmp_path), reference)
 
 
+def _slurm_step_env(task: int, ntasks: int) -> dict:
+    """The variables `srun` sets for task `task` of a one-node step (what jax.distributed's
+    SLURM cluster detection reads); the job id is chosen so that its coordinator port
+    (job id mod 4096 + 61440) is free on loopback."""
+    while True:
+        port = _free_port()
+        if port >= 61440:
+            break
+    env = _env(1)
+    env.update(SLURM_JOB_ID=str(port - 61440 + 4096 * 7), SLURM_STEP_ID="0", SLURM_NTASKS=str(ntasks),
+               SLURM_PROCID=str(task), SLURM_LOCALID=str(task), SLURM_STEP_NODELIST="localhost",
+               SLURM_STEP_NUM_NODES="1", SLURM_NODELIST="localhost")
+    return env
+
+
+def test_srun_step_is_detected_without_flags_and_equals_one_process(reference, tmp_path):
+    """`srun -n 2 jaxbrace mc ...` emulated: no --coordinator flags, only SLURM's variables."""
+    envs = [_slurm_step_env(0, 2)]
+    envs.append(dict(envs[0], SLURM_PROCID="1", SLURM_LOCALID="1"))
+    procs = [subprocess.Popen(_mc_cmd(tmp_path), cwd=ROOT, env=e, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True) for e in envs]
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(o[-2000:] for o in outs)
+    assert "2 device(s) in 2 process(es)" in outs[0]
+    _assert_same_rows(_table(tmp_path), reference)
+
+
+def test_slurm_job_array_tasks_share_the_chunks_and_the_last_writes_the_summary(reference, tmp_path):
+    """`#SBATCH --array=3-4` emulated: two independent workers (task ids 3 and 4, so the
+    array's minimum is subtracted) compute alternate chunks into one folder; the second,
+    finding every chunk finished, writes the summary; the rows equal one uninterrupted run."""
+    folder = tmp_path / "mc" / "npic_set_1"
+    for task in (3, 4):
+        env = dict(_env(1), SLURM_ARRAY_TASK_COUNT="2", SLURM_ARRAY_TASK_ID=str(task),
+                   SLURM_ARRAY_TASK_MIN="3", SLURM_ARRAY_JOB_ID="99")
+        r = subprocess.run(_mc_cmd(tmp_path, "--resume"), cwd=ROOT, env=env, capture_output=True,
+                           text=True, timeout=600)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        if task == 3:
+            assert not (folder / "summary.json").exists()  # chunks 1 and 3 are the other task's
+    events = [json.loads(s) for s in (folder / "events.jsonl").read_text().splitlines()]
+    written = sorted(e["chunk"] for e in events if e["event"] == "written")
+    assert written == [0, 1, 2, 3]  # each chunk once
+    _assert_same_rows(_table(tmp_path), reference)
+    assert json.loads((folder / "summary.json").read_text())["statistics"]["n"] == N
+
+
 def test_sigkill_mid_run_then_resume_loses_and_repeats_no_chunk(tmp_path):
     n, chunk = 40, 2  # 20 chunks
     killed, whole = tmp_path / "killed", tmp_path / "whole"

@@ -80,11 +80,13 @@ _KERNEL_FREE = {"get-tuple-element", "bitcast", "constant", "tuple", "parameter"
 
 
 def scan_body_op_count(hlo_text: str) -> dict:
-    """XLA operations executed per step of the longest while loop (the rollout's scan).
+    """XLA operations executed per step of the rollout's scan.
 
-    Counts the instructions of the loop body that do work (not get-tuple-element, bitcast,
-    constant, tuple, parameter); a while loop nested in the body counts with its body's
-    ops times its known trip count.
+    The step is the body of the longest while loop; it counts the instructions that do
+    work (not get-tuple-element, bitcast, constant, tuple, parameter); a while loop nested
+    in it counts with its body's ops times its known trip count. The rollout runs its steps
+    in blocks (an outer loop over blocks of periods, which draws the sensor noise of a
+    block at once): the outer body's own ops count divided by the block length.
     """
     comps, cur = {}, None
     for line in hlo_text.splitlines():
@@ -94,29 +96,41 @@ def scan_body_op_count(hlo_text: str) -> dict:
         elif cur is not None and line.startswith("  "):
             cur.append(line)
 
-    def ops(name, seen=()):
+    def trips_of(line):
+        trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
+        return int(trips.group(1)) if trips else 1
+
+    def ops(name, seen=(), skip_body=None):
         counts = {}
         for line in comps.get(name, []):
             m = re.search(r"= \S+ ([\w\-]+)\(", line)
             if not m or m.group(1) in _KERNEL_FREE:
                 continue
             op = m.group(1)
-            counts[op] = counts.get(op, 0) + 1
-            if op == "while" and name not in seen:
+            if op == "while":
                 body = re.search(r"body=%?([\w.\-]+)", line).group(1)
-                trips = re.search(r'"known_trip_count":\{"n":"(\d+)"', line)
-                n = int(trips.group(1)) if trips else 1
+                if body == skip_body or name in seen:
+                    continue
+                counts[op] = counts.get(op, 0) + 1
                 for k, v in ops(body, seen + (name,)).items():
-                    counts[k] = counts.get(k, 0) + n * v
+                    counts[k] = counts.get(k, 0) + trips_of(line) * v
+            else:
+                counts[op] = counts.get(op, 0) + 1
         return counts
 
-    whiles = [(re.search(r"body=%?([\w.\-]+)", l).group(1), l)
-              for ls in comps.values() for l in ls if " while(" in l]
+    whiles = [(name, re.search(r"body=%?([\w.\-]+)", l).group(1), l)
+              for name, ls in comps.items() for l in ls if " while(" in l]
     if not whiles:
         return {"total": 0}
-    body = max(whiles, key=lambda w: len(comps.get(w[0], [])))[0]
-    counts = ops(body)
-    return {"total": int(sum(counts.values())), **dict(sorted(counts.items(), key=lambda x: -x[1]))}
+    _, body, _ = max(whiles, key=lambda w: len(comps.get(w[1], [])))
+    counts = {k: float(v) for k, v in ops(body).items()}
+    for outer, inner, line in whiles:  # the block loop around the step loop
+        if inner == body:
+            n = trips_of(line)
+            for k, v in ops(outer, skip_body=body).items():
+                counts[k] = counts.get(k, 0.0) + v / n
+    counts = {k: round(v, 2) for k, v in counts.items()}
+    return {"total": round(sum(counts.values()), 1), **dict(sorted(counts.items(), key=lambda x: -x[1]))}
 
 
 def _dgemm_rate_one_core(n=1024):
