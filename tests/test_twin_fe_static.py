@@ -158,3 +158,34 @@ def test_condensed_solve_equals_the_full_solve(coarse_model):
     bonded_full = fs.solve_tied(model, pad_moves, full["active"], bonded=True)[1]
     bonded = fs.condensed_contact(model, fs.condense(model, bonded=True), moves, active=full["active"])["forces"]
     np.testing.assert_allclose(bonded, bonded_full, rtol=0, atol=1e-9 * np.abs(bonded_full).max())
+
+
+def _mirrored(pts, tets, z0):
+    """The full mesh from a half (z >= z0) one: reflected about z = z0, plane nodes merged."""
+    on = np.abs(pts[:, 2] - z0) <= 1e-9
+    image = np.where(on, np.arange(len(pts)), len(pts) + np.cumsum(~on) - 1)
+    refl = pts[~on] * [1.0, 1.0, -1.0] + [0.0, 0.0, 2 * z0]
+    return np.concatenate([pts, refl]), np.concatenate([tets, image[tets][:, [0, 1, 3, 2]]])
+
+
+def test_half_model_equals_the_mirror_symmetric_full_model(ring_pads):
+    """The half mesh (z >= centre_z, u_z = 0 on the plane, ring forces doubled) gives the
+    level-stiffness matrix of the full mesh made by mirroring it, frictionless and bonded:
+    torso, pads and the x load are symmetric, and the solution of a convex problem is too."""
+    _, ring_y = ring_pads
+    params = fe.FEParams()
+    pads = fs.ellipse_pads(SHAPE, ring_y, params.pad_angles_deg)
+    pts, tets, (_, _, uz) = fs.graded_torso_mesh(SHAPE, pads, h_fine=0.04, h_coarse=0.12, half=True)
+    assert uz[0] == 0.0 and np.all(fs.signed_volumes(pts, tets) > 0)
+    z0 = SHAPE.centre_z
+    half = fs.static_torso(pts, tets, pads, SHAPE.pinned_height, pin_rule="plane", mirror_z=z0)
+    assert half.mirrored and len(half.pads) == 12  # 0 and 180 deg on the plane, 35 and 145 above
+    full_pts, full_tets = _mirrored(pts, tets, z0)
+    assert np.all(fs.signed_volumes(full_pts, full_tets) > 0)
+    full = fs.static_torso(full_pts, full_tets, pads, SHAPE.pinned_height, pin_rule="plane")
+    h, f = fs.level_stiffness(half, bonded_too=True), fs.level_stiffness(full, bonded_too=True)
+    for key in ("K", "k_all", "K_bonded", "k_all_bonded"):
+        np.testing.assert_allclose(h[key], f[key], rtol=1e-8, atol=1e-8 * np.abs(f[key]).max())
+    assert np.all(np.diag(h["K"]) > 0)
+    with pytest.raises(ValueError, match="mirror_z"):
+        fs.static_torso(full_pts, full_tets, pads, SHAPE.pinned_height, pin_rule="plane", mirror_z=z0)

@@ -1,7 +1,7 @@
 """Mesh convergence of the torso stiffness on the quasi-static linear FE (`twin.fe_static`).
 
 `python -m jaxbrace.experiments.fe_static_convergence [--out results] [--uniform 3 4 ...]
-[--graded 20 14 10 ...]` writes `<out>/mujoco/fe_static_convergence.csv` after each level
+[--graded 20 14 10 ...] [--half 20 14 ... 3.5]` writes `<out>/mujoco/fe_static_convergence.csv` after each level
 (partial results survive; levels of earlier runs that this one does not redo are kept) and `fe_static_convergence.png`; `jaxbrace twin` quotes the CSV
 in section 3.1 of its report. Two sequences:
 
@@ -9,7 +9,11 @@ in section 3.1 of its report. Two sequences:
   meshes of the MuJoCo flex study (`fe_convergence.csv`), for the comparison;
 - "graded": locally refined meshes (`fe_static.graded_torso_mesh`), cells of h_fine (mm,
   the level's name) over the pads and the surface under them growing to h_coarse, a node
-  plane at the pinned height (pinned y <= pinned_height: the same fixation on every level).
+  plane at the pinned height (pinned y <= pinned_height: the same fixation on every level);
+- "half": the same graded meshes of the half z >= centre_z only (`graded_torso_mesh(half=True)`,
+  `static_torso(mirror_z=...)`): torso, pads (angles +-35, 0, 180, 145/215 deg) and the x
+  load are mirror-symmetric about that plane, so u_z = 0 there and the ring forces count
+  twice. Half the unknowns, so one level finer (3.5 mm) fits; this is the converged sequence.
 
 Per level: the static level-stiffness matrix (one ring pushed -12 mm at a time, the others
 held), frictionless pads (tangential free) and bonded (no slip on the same contact set),
@@ -30,7 +34,9 @@ from .files import write_csv
 
 NAMES = ("T11", "T7", "T4")
 # (h_fine, h_coarse) in m per graded level, named by h_fine in mm.
-GRADED = {20: (0.020, 0.06), 14: (0.014, 0.05), 10: (0.010, 0.04), 7: (0.007, 0.035), 5: (0.005, 0.03)}
+GRADED = {20: (0.020, 0.06), 14: (0.014, 0.05), 10: (0.010, 0.04), 7: (0.007, 0.035), 5: (0.005, 0.03),
+          3.5: (0.0035, 0.025)}
+SEQUENCES = ("uniform", "graded", "half")
 
 
 BONDED_MAX_VERTICES = 12000  # the bonded variant triples the condensed solves: coarser levels only
@@ -53,7 +59,11 @@ def level_row(sequence, mesh, model, runtime_build, extra):
         for j, m in enumerate(NAMES):
             if i != j:
                 row[f"K_{n}_{m}"] = float(res["K"][i, j])
-    row["footprint_area_cm2_mean"] = float(1e4 * model.areas.mean())
+    n_full = len(model.pads)  # per pad of the full torso: in a half model a pad on the plane is cut in
+    if model.mirrored:  # two, one above it stands for itself and its image
+        on_plane = np.array([abs(p.centre[2] - model.points[:, 2].min()) <= 1e-9 for p in model.pads])
+        n_full = int(2 * (~on_plane).sum() + on_plane.sum())
+    row["footprint_area_cm2_mean"] = float(1e4 * (2 if model.mirrored else 1) * model.areas.sum() / n_full)
     row["contact_iterations_max"] = max(c["iterations"] for c in res["one_ring"] + [res["all_rings"]])
     row["runtime_s"] = runtime_build + time.perf_counter() - t0
     return row
@@ -69,27 +79,34 @@ def run_uniform(brace, n, params=fe.FEParams()):
                      dict(h_fine_mm=1e3 * shape.height / (2 * n), h_coarse_mm=1e3 * shape.height / (2 * n)))
 
 
-def run_graded(brace, h_fine, h_coarse, params=fe.FEParams()):
+def level_name(sequence, h_mm):
+    return f"{'half' if sequence == 'half' else 'graded'} {h_mm:g} mm"
+
+
+def run_graded(brace, h_fine, h_coarse, params=fe.FEParams(), half=False):
     t0 = time.perf_counter()
     shape = fe.TorsoShape()
     ring_y = [float(brace.ring_origins[k][1]) for k in range(3)]
     pads = fs.ellipse_pads(shape, ring_y, params.pad_angles_deg)
-    pts, tets, _ = fs.graded_torso_mesh(shape, pads, params.pad_size, h_fine, h_coarse)
-    model = fs.static_torso(pts, tets, pads, shape.pinned_height, params.pad_size, pin_rule="plane")
-    return level_row("graded", f"graded {1e3 * h_fine:g} mm", model, time.perf_counter() - t0,
+    pts, tets, _ = fs.graded_torso_mesh(shape, pads, params.pad_size, h_fine, h_coarse, half=half)
+    model = fs.static_torso(pts, tets, pads, shape.pinned_height, params.pad_size, pin_rule="plane",
+                            mirror_z=shape.centre_z if half else None)
+    sequence = "half" if half else "graded"
+    return level_row(sequence, level_name(sequence, 1e3 * h_fine), model, time.perf_counter() - t0,
                      dict(h_fine_mm=1e3 * h_fine, h_coarse_mm=1e3 * h_coarse))
 
 
 def with_changes(rows):
     """Adds change_<ring>_pct (one-ring, frictionless) against the previous level of the
-    same sequence (nan on a sequence's first level)."""
+    same sequence (nan on a sequence's first level). A row read back from the CSV keeps its
+    change when its previous level was read back too (computed at full precision when it ran)."""
     out, last = [], {}
-    for r in rows:
-        r = dict(r)
-        prev = last.get(r["sequence"])
-        for n in NAMES:
-            r[f"change_{n}_pct"] = float("nan") if prev is None else 100 * (r[f"k_{n}"] / prev[f"k_{n}"] - 1)
-        last[r["sequence"]] = r
+    for row in rows:
+        r, prev = dict(row), last.get(row["sequence"])
+        if "change_T11_pct" not in row or (prev is not None and "change_T11_pct" not in prev):
+            for n in NAMES:
+                r[f"change_{n}_pct"] = float("nan") if prev is None else 100 * (r[f"k_{n}"] / prev[f"k_{n}"] - 1)
+        last[row["sequence"]] = row
         out.append(r)
     return out
 
@@ -102,7 +119,7 @@ def plot(path, rows, mujoco_rows=None):
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for k, n in enumerate(NAMES):
-        for seq, style in (("uniform", "o-"), ("graded", "s-")):
+        for seq, style in (("uniform", "o-"), ("graded", "s-"), ("half", "^--")):
             rs = [r for r in rows if r["sequence"] == seq]
             if rs:
                 ax.plot([r["n_vertices"] for r in rs], [r[f"k_{n}"] for r in rs], style, color=f"C{k}",
@@ -120,8 +137,8 @@ def plot(path, rows, mujoco_rows=None):
 
 
 def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10, 12), graded=(20, 14, 10, 7, 5),
-                           config_dir=None, log=print):
-    """Run the levels (uniform first, then graded), rewriting the CSV after each."""
+                           config_dir=None, log=print, half=(20, 14, 10, 7, 5, 3.5)):
+    """Run the levels (uniform first, then graded, then half), rewriting the CSV after each."""
     from .twin_report import read_convergence, read_static_convergence
 
     out_dir = os.path.join(out_root, "mujoco")
@@ -129,17 +146,19 @@ def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10,
     brace = jb.load_config(jb.config_paths(config_dir)["brace"])
     path = os.path.join(out_dir, "fe_static_convergence.csv")
     mujoco_rows = read_convergence(os.path.join(out_dir, "fe_convergence.csv"))
-    redo = {f"{n}x{n}x{2 * n}" for n in uniform} | {f"graded {GRADED[h][0] * 1e3:g} mm" for h in graded if h in GRADED}
-    rows = [r for r in (read_static_convergence(path) or []) if r["mesh"] not in redo]  # earlier runs' levels
-    jobs = [(lambda n=n: run_uniform(brace, n)) for n in uniform]
-    for h in graded:
+    for h in tuple(graded) + tuple(half):
         if h not in GRADED:
             raise ValueError(f"graded level {h} mm not in {sorted(GRADED)}")
-        jobs.append(lambda h=h: run_graded(brace, *GRADED[h]))
+    redo = ({f"{n}x{n}x{2 * n}" for n in uniform} | {level_name("graded", GRADED[h][0] * 1e3) for h in graded}
+            | {level_name("half", GRADED[h][0] * 1e3) for h in half})
+    rows = [r for r in (read_static_convergence(path) or []) if r["mesh"] not in redo]  # earlier runs' levels
+    jobs = [(lambda n=n: run_uniform(brace, n)) for n in uniform]
+    jobs += [(lambda h=h: run_graded(brace, *GRADED[h])) for h in graded]
+    jobs += [(lambda h=h: run_graded(brace, *GRADED[h], half=True)) for h in half]
     for job in jobs:
         row = job()
         rows.append(row)
-        rows.sort(key=lambda r: (r["sequence"] != "uniform", -r["h_fine_mm"]))
+        rows.sort(key=lambda r: (SEQUENCES.index(r["sequence"]), -r["h_fine_mm"]))
         out = with_changes(rows)
         write_csv(path, out)
         plot(os.path.join(out_dir, "fe_static_convergence.png"), out, mujoco_rows)
@@ -155,10 +174,11 @@ def main(argv=None):
     parser.add_argument("--out", default="results")
     parser.add_argument("--config", default=None)
     parser.add_argument("--uniform", type=int, nargs="*", default=[3, 4, 5, 6, 7, 8, 9, 10, 12])
-    parser.add_argument("--graded", type=int, nargs="*", default=[20, 14, 10, 7, 5])
+    parser.add_argument("--graded", type=float, nargs="*", default=[20, 14, 10, 7, 5])
+    parser.add_argument("--half", type=float, nargs="*", default=[20, 14, 10, 7, 5, 3.5])
     args = parser.parse_args(argv)
     run_static_convergence(args.out, tuple(args.uniform), tuple(args.graded), args.config,
-                           log=lambda m: print(m, flush=True))
+                           log=lambda m: print(m, flush=True), half=tuple(args.half))
 
 
 if __name__ == "__main__":

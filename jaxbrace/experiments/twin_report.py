@@ -166,7 +166,7 @@ def _static_convergence_text(rows, conv):
             "change_T4_pct", "k_bonded_T11", "k_bonded_T7", "k_bonded_T4", "k_all_T11", "k_all_T7", "k_all_T4",
             "runtime_s"]
     verdicts, worst = {}, {}
-    for seq in ("uniform", "graded"):
+    for seq in ("uniform", "graded", "half"):
         rs = [r for r in rows if r["sequence"] == seq]
         if len(rs) < 2:
             continue
@@ -174,9 +174,21 @@ def _static_convergence_text(rows, conv):
         verdicts[seq] = (rs[-2]["mesh"], rs[-1]["mesh"], worst[seq] < 5.0)
     lines = []
     for seq, (a, b, ok) in verdicts.items():
-        lines.append(f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
-                     f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
-    best = "graded" if "graded" in verdicts else next(iter(verdicts), None)
+        line = (f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
+                f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
+        rs = [r for r in rows if r["sequence"] == seq]
+        if len(rs) >= 3:  # is the change shrinking? (a geometric rate q leaves q / (1 - q) x the last change)
+            q = [rs[-1][f"change_{n}_pct"] / rs[-2][f"change_{n}_pct"] for n in names]
+            if max(q) > 0.8:
+                line += (" The change is not shrinking: the previous one was "
+                         + ", ".join(f"{abs(rs[-2][f'change_{n}_pct']):.1f}" for n in names)
+                         + " % (T11, T7, T4), the last " + ", ".join(f"{abs(rs[-1][f'change_{n}_pct']):.1f}"
+                                                                   for n in names)
+                         + " % (ratio " + ", ".join(f"{x:.2f}" for x in q) + "), so the last change understates "
+                         "the distance to the limit (at a steady ratio q that distance is q / (1 - q) x the last "
+                         "change).")
+        lines.append(line)
+    best = next((s for s in ("half", "graded") if s in verdicts), next(iter(verdicts), None))
     text = [_md_table(rows, cols), "",
             "Static FE (`twin/fe_static.py`): the same torso, material, weightless body and pinning, as linear "
             "elasticity on the same linear tetrahedra (scipy.sparse), each pad a rigid flat punch tied to the surface "
@@ -186,7 +198,13 @@ def _static_convergence_text(rows, conv):
             "k_bonded ties the tangential displacement too (no slip) on the same contact set; k_all moves every "
             "ring. \"uniform\" is the MuJoCo study's own meshes, pads and pinning; \"graded\" is locally refined "
             "(cells of h_fine over the pads and the surface under them, growing to h_coarse elsewhere; a node plane "
-            "at the pinned height). change = against the previous level of the same sequence.", ""]
+            "at the pinned height). \"half\" is the same graded meshes of the half z >= centre_z only: torso, pads "
+            "(+-35, 0, 180, 145/215 deg) and the x load are mirror-symmetric about that plane, so u_z = 0 on it and "
+            "the ring forces count twice (exact: a test checks it against the mirrored full mesh); half the unknowns, "
+            "so one level finer (3.5 mm) fits. Its meshes are not those of \"graded\" (the grading starts at the "
+            "plane, and the tetrahedra's split is not mirror-symmetric on a full mesh), so the two sequences differ "
+            "level by level and converge to the same limit. change = against the previous level of the same "
+            "sequence.", ""]
     text += lines
     if conv is not None:
         both = [(m, r) for m in conv for r in rows if r["sequence"] == "uniform" and r["mesh"] == m["mesh"]]

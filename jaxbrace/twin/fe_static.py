@@ -19,7 +19,9 @@ exactly linear in the move and in E.
 Meshes: `structured_torso_mesh` is `fe_torso.torso_mesh` with arbitrary 1-D node
 coordinates (identical for uniform ones); `graded_torso_mesh` clusters them around the pads
 in the cross-section and around the ring heights along the spine (locally refined, still
-conforming: a tensor grid of hexahedra, each split into the same 6 tetrahedra).
+conforming: a tensor grid of hexahedra, each split into the same 6 tetrahedra); with
+half=True only the half z >= centre_z, solved with `static_torso(mirror_z=centre_z)` (the
+torso, the pads and an x load are mirror-symmetric: half the unknowns, the same answer).
 Units: m, N, Pa.
 """
 
@@ -105,11 +107,12 @@ def pads_from_layout(layout, pad_thickness, pad_clearance):
 
 
 def graded_torso_mesh(shape: TorsoShape, pads, pad_size=(0.02, 0.03), h_fine=0.005, h_coarse=0.04,
-                      growth=0.3, margin=0.005):
+                      growth=0.3, margin=0.005, half=False):
     """Locally refined structured mesh: cells of about h_fine (m) over each pad's footprint
     (+ margin on every side) and through the surface layer under it, growing by `growth`
     per metre of distance to h_coarse elsewhere. The footprint edges, the axis planes and
     the pinned height are node planes. pads: `ellipse_pads` (their position only).
+    half: only the half z >= shape.centre_z (uz on [0, 1]; for `static_torso(mirror_z=...)`).
     Returns (points, tets, (ux, yh, uz))."""
     half_w, half_h = 0.5 * pad_size[0] + margin, 0.5 * pad_size[1] + margin
     a, b, height = shape.half_width, shape.half_depth, shape.height
@@ -144,9 +147,9 @@ def graded_torso_mesh(shape: TorsoShape, pads, pad_size=(0.02, 0.03), h_fine=0.0
     fixed_y = [shape.pinned_height / height] + [(y + sgn * 0.5 * pad_size[1]) / height
                                                 for y in ring_y for sgn in (-1, 1)]
     ux = graded_coordinates(-1.0, 1.0, bands_x, fixed_x, h_fine, h_coarse, growth, scale=a)
-    uz = graded_coordinates(-1.0, 1.0, bands_z, fixed_z, h_fine, h_coarse, growth, scale=b)
+    uz = graded_coordinates(0.0 if half else -1.0, 1.0, bands_z, fixed_z, h_fine, h_coarse, growth, scale=b)
     yh = graded_coordinates(0.0, 1.0, bands_y, fixed_y, h_fine, h_coarse, growth, scale=height)
-    pts, tets = structured_torso_mesh(shape, ux, yh, uz)
+    pts, tets = structured_torso_mesh(shape, ux, yh, uz, half=half)
     return pts, tets, (ux, yh, uz)
 
 
@@ -268,15 +271,21 @@ class StaticTorso(NamedTuple):
     alpha: float  # penalty, N/m^3
     bonded: bool  # tangential displacement tied too (no slip) where in contact
     young: float
+    mirrored: bool = False  # half model (`static_torso(mirror_z=...)`): ring forces count twice
 
 
 def static_torso(pts, tets, pads, pinned_height, pad_size=(0.02, 0.03), young=YOUNG, poisson=POISSON,
-                 tangential="frictionless", penalty=1e4, pin_rule="below", resolution=None):
+                 tangential="frictionless", penalty=1e4, pin_rule="below", resolution=None, mirror_z=None):
     """Assemble the model. tangential: "frictionless" (normal displacement tied) or
     "bonded" (all three, where in contact). pin_rule: "below" (y < pinned_height, as
     fe_torso's MuJoCo model) or "plane" (y <= pinned_height + 1e-9, for meshes with a node
     plane there). penalty: alpha = penalty E / a (a = sqrt(pad area / pi)); the tie's
-    own compliance is then ~1/penalty of the punch's."""
+    own compliance is then ~1/penalty of the punch's.
+    mirror_z (m): pts is the half z >= mirror_z of a body whose shape, pads and load are
+    mirror-symmetric about that plane (loads along x and y only): u_z = 0 on the plane,
+    the pads below it are dropped (their images are the kept ones), the footprints that
+    straddle it are cut by the mesh, and `level_stiffness` counts the ring forces twice.
+    The problem is strictly convex, so its solution is symmetric and the half is exact."""
     if tangential not in ("frictionless", "bonded"):
         raise ValueError(f"tangential must be 'frictionless' or 'bonded', got {tangential!r}")
     if pin_rule not in ("below", "plane"):
@@ -285,7 +294,16 @@ def static_torso(pts, tets, pads, pinned_height, pad_size=(0.02, 0.03), young=YO
     pinned = pts[:, 1] < pinned_height if pin_rule == "below" else pts[:, 1] <= pinned_height + 1e-9
     if not np.any(pinned):
         raise ValueError(f"no node below pinned_height = {pinned_height} m")
-    free = np.nonzero(np.repeat(~pinned, 3))[0]
+    fixed = np.repeat(pinned[:, None], 3, axis=1)
+    if mirror_z is not None:
+        if pts[:, 2].min() < mirror_z - 1e-9:
+            raise ValueError(f"mirror_z = {mirror_z} m: the mesh reaches below it (z min {pts[:, 2].min():.6g} m)")
+        on_plane = np.abs(pts[:, 2] - mirror_z) <= 1e-9
+        if not np.any(on_plane):
+            raise ValueError(f"mirror_z = {mirror_z} m: no mesh node on the symmetry plane")
+        fixed[on_plane, 2] = True
+        pads = [p for p in pads if p.centre[2] >= mirror_z - 1e-9]
+    free = np.nonzero(~fixed.ravel())[0]
     tris = surface_triangles(tets, pts)
     quads = [footprint_quadrature(pts, tris, pad, pad_size, resolution) for pad in pads]
     a_eq = np.sqrt(pad_size[0] * pad_size[1] / np.pi)
@@ -293,7 +311,7 @@ def static_torso(pts, tets, pads, pinned_height, pad_size=(0.02, 0.03), young=YO
                        np.concatenate([np.full(len(q[2]), p) for p, q in enumerate(quads)]),
                        np.concatenate([q[0] for q in quads]), np.concatenate([q[1] for q in quads]),
                        np.concatenate([q[2] for q in quads]), np.array([q[2].sum() for q in quads]),
-                       penalty * young / a_eq, tangential == "bonded", young)
+                       penalty * young / a_eq, tangential == "bonded", young, mirror_z is not None)
 
 
 def _point_values(model, u):
@@ -413,7 +431,9 @@ def condense(model: StaticTorso, bonded=False, chunk=256):
     rows = (3 * np.repeat(nodes, r_dim)[:, None] + np.arange(3)).ravel()
     vals = dirs[np.repeat(pads, r_dim), np.tile(np.arange(r_dim), len(keys))].ravel()
     v = sp.coo_matrix((vals, (rows, cols)), shape=(n, m)).tocsr()[model.free]
-    if v.shape[1] != m or abs(v).sum() < m - 1e-9:  # a footprint node pinned
+    # A footprint node pinned (its x DOF fixed; a mirror plane only fixes z, and a tied z
+    # component there stays 0 = its target under x and y moves).
+    if not np.all(np.isin(3 * nodes, model.free)):
         raise ValueError("a pad footprint touches a pinned node")
     lu = spla.splu(sp.csc_matrix(model.stiffness[model.free][:, model.free]), permc_spec="MMD_AT_PLUS_A")
     g = np.zeros((m, m))
@@ -473,9 +493,12 @@ def level_stiffness(model: StaticTorso, move=-12e-3, bonded_too=False):
     the row sums of K only where the contact set is the same. Frictionless pads (the
     model's tangential setting is not used here); bonded_too: also K_bonded, k_all_bonded
     (no slip, on the frictionless contact sets). Runs: one_ring (3,), all_rings (dicts of
-    `condensed_contact`). Solved on the condensed model (`condense`)."""
+    `condensed_contact`). Solved on the condensed model (`condense`). A mirrored model
+    (half, `static_torso(mirror_z=...)`) counts its ring forces twice (one_ring and
+    all_rings keep the half model's own pad forces)."""
     ring_of = np.array([p.ring for p in model.pads])
-    per_ring = lambda f: np.array([f[ring_of == i, 0].sum() / move for i in range(3)])
+    factor = 2.0 if model.mirrored else 1.0
+    per_ring = lambda f: np.array([factor * f[ring_of == i, 0].sum() / move for i in range(3)])
     cond = condense(model)
     cond_b = condense(model, bonded=True) if bonded_too else None
     cases = []

@@ -95,16 +95,18 @@ def _square_to_disc(x, z):
     return x * np.sqrt(1 - z**2 / 2), z * np.sqrt(1 - x**2 / 2)
 
 
-def structured_torso_mesh(shape: TorsoShape, ux, yh, uz):
+def structured_torso_mesh(shape: TorsoShape, ux, yh, uz, half=False):
     """Tetrahedral mesh of the elliptic cylinder on a tensor grid of 1-D node coordinates.
 
     ux, uz: increasing node coordinates on [-1, 1] of the square (mapped square -> disc as
-    in `torso_mesh`); yh: increasing heights on [0, 1] (x shape.height).
+    in `torso_mesh`); yh: increasing heights on [0, 1] (x shape.height). half: uz on
+    [0, 1] instead, the half z >= shape.centre_z (for a mirror-symmetric model).
     Returns points (V, 3) m and tets (E, 4), every volume positive; with uniform
     coordinates it is `torso_mesh` (same node order and tets).
     """
     ux, yh, uz = (np.asarray(c, float) for c in (ux, yh, uz))
-    for name, c, lo, hi in (("ux", ux, -1.0, 1.0), ("yh", yh, 0.0, 1.0), ("uz", uz, -1.0, 1.0)):
+    uz_lo = 0.0 if half else -1.0
+    for name, c, lo, hi in (("ux", ux, -1.0, 1.0), ("yh", yh, 0.0, 1.0), ("uz", uz, uz_lo, 1.0)):
         if c.ndim != 1 or len(c) < 3 or np.any(np.diff(c) <= 0) or c[0] != lo or c[-1] != hi:
             raise ValueError(f"{name} must be >= 3 increasing coordinates from {lo} to {hi}")
     n, m, p = len(ux) - 1, len(yh) - 1, len(uz) - 1
