@@ -37,6 +37,7 @@ NAMES = ("T11", "T7", "T4")
 GRADED = {20: (0.020, 0.06), 14: (0.014, 0.05), 10: (0.010, 0.04), 7: (0.007, 0.035), 5: (0.005, 0.03),
           3.5: (0.0035, 0.025)}
 SEQUENCES = ("uniform", "graded", "half")
+GROWTH = 0.3  # cell-size growth per metre from the pads (graded_torso_mesh's default)
 
 
 BONDED_MAX_VERTICES = 12000  # the bonded variant triples the condensed solves: coarser levels only
@@ -79,19 +80,23 @@ def run_uniform(brace, n, params=fe.FEParams()):
                      dict(h_fine_mm=1e3 * shape.height / (2 * n), h_coarse_mm=1e3 * shape.height / (2 * n)))
 
 
+def sequence_name(half, growth=GROWTH):
+    return ("half" if half else "graded") + ("" if growth == GROWTH else f" growth {growth:g}")
+
+
 def level_name(sequence, h_mm):
-    return f"{'half' if sequence == 'half' else 'graded'} {h_mm:g} mm"
+    return f"{sequence.replace(' growth ', ' g')} {h_mm:g} mm"
 
 
-def run_graded(brace, h_fine, h_coarse, params=fe.FEParams(), half=False):
+def run_graded(brace, h_fine, h_coarse, params=fe.FEParams(), half=False, growth=GROWTH):
     t0 = time.perf_counter()
     shape = fe.TorsoShape()
     ring_y = [float(brace.ring_origins[k][1]) for k in range(3)]
     pads = fs.ellipse_pads(shape, ring_y, params.pad_angles_deg)
-    pts, tets, _ = fs.graded_torso_mesh(shape, pads, params.pad_size, h_fine, h_coarse, half=half)
+    pts, tets, _ = fs.graded_torso_mesh(shape, pads, params.pad_size, h_fine, h_coarse, growth, half=half)
     model = fs.static_torso(pts, tets, pads, shape.pinned_height, params.pad_size, pin_rule="plane",
                             mirror_z=shape.centre_z if half else None)
-    sequence = "half" if half else "graded"
+    sequence = sequence_name(half, growth)
     return level_row(sequence, level_name(sequence, 1e3 * h_fine), model, time.perf_counter() - t0,
                      dict(h_fine_mm=1e3 * h_fine, h_coarse_mm=1e3 * h_coarse))
 
@@ -119,7 +124,9 @@ def plot(path, rows, mujoco_rows=None):
 
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     for k, n in enumerate(NAMES):
-        for seq, style in (("uniform", "o-"), ("graded", "s-"), ("half", "^--")):
+        styles = {"uniform": "o-", "graded": "s-", "half": "^--"}
+        for seq in dict.fromkeys(r["sequence"] for r in rows):
+            style = styles.get(seq, "v:")
             rs = [r for r in rows if r["sequence"] == seq]
             if rs:
                 ax.plot([r["n_vertices"] for r in rs], [r[f"k_{n}"] for r in rs], style, color=f"C{k}",
@@ -137,8 +144,11 @@ def plot(path, rows, mujoco_rows=None):
 
 
 def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10, 12), graded=(20, 14, 10, 7, 5),
-                           config_dir=None, log=print, half=(20, 14, 10, 7, 5, 3.5)):
-    """Run the levels (uniform first, then graded, then half), rewriting the CSV after each."""
+                           config_dir=None, log=print, half=(20, 14, 10, 7, 5, 3.5), growth=GROWTH):
+    """Run the levels (uniform first, then graded, then half), rewriting the CSV after each.
+    growth other than GROWTH: the graded and half levels are a sequence of their own
+    ("half growth 0.15": cells grow half as fast away from the pads, the transition
+    region refined too), a check of what the h_fine sequences do not refine."""
     from .twin_report import read_convergence, read_static_convergence
 
     out_dir = os.path.join(out_root, "mujoco")
@@ -149,16 +159,18 @@ def run_static_convergence(out_root="results", uniform=(3, 4, 5, 6, 7, 8, 9, 10,
     for h in tuple(graded) + tuple(half):
         if h not in GRADED:
             raise ValueError(f"graded level {h} mm not in {sorted(GRADED)}")
-    redo = ({f"{n}x{n}x{2 * n}" for n in uniform} | {level_name("graded", GRADED[h][0] * 1e3) for h in graded}
-            | {level_name("half", GRADED[h][0] * 1e3) for h in half})
+    redo = ({f"{n}x{n}x{2 * n}" for n in uniform}
+            | {level_name(sequence_name(False, growth), GRADED[h][0] * 1e3) for h in graded}
+            | {level_name(sequence_name(True, growth), GRADED[h][0] * 1e3) for h in half})
     rows = [r for r in (read_static_convergence(path) or []) if r["mesh"] not in redo]  # earlier runs' levels
     jobs = [(lambda n=n: run_uniform(brace, n)) for n in uniform]
-    jobs += [(lambda h=h: run_graded(brace, *GRADED[h])) for h in graded]
-    jobs += [(lambda h=h: run_graded(brace, *GRADED[h], half=True)) for h in half]
+    jobs += [(lambda h=h: run_graded(brace, *GRADED[h], growth=growth)) for h in graded]
+    jobs += [(lambda h=h: run_graded(brace, *GRADED[h], half=True, growth=growth)) for h in half]
     for job in jobs:
         row = job()
         rows.append(row)
-        rows.sort(key=lambda r: (SEQUENCES.index(r["sequence"]), -r["h_fine_mm"]))
+        rows.sort(key=lambda r: (SEQUENCES.index(r["sequence"]) if r["sequence"] in SEQUENCES else len(SEQUENCES),
+                                 r["sequence"], -r["h_fine_mm"]))
         out = with_changes(rows)
         write_csv(path, out)
         plot(os.path.join(out_dir, "fe_static_convergence.png"), out, mujoco_rows)
@@ -176,9 +188,10 @@ def main(argv=None):
     parser.add_argument("--uniform", type=int, nargs="*", default=[3, 4, 5, 6, 7, 8, 9, 10, 12])
     parser.add_argument("--graded", type=float, nargs="*", default=[20, 14, 10, 7, 5])
     parser.add_argument("--half", type=float, nargs="*", default=[20, 14, 10, 7, 5, 3.5])
+    parser.add_argument("--growth", type=float, default=GROWTH)
     args = parser.parse_args(argv)
     run_static_convergence(args.out, tuple(args.uniform), tuple(args.graded), args.config,
-                           log=lambda m: print(m, flush=True), half=tuple(args.half))
+                           log=lambda m: print(m, flush=True), half=tuple(args.half), growth=args.growth)
 
 
 if __name__ == "__main__":

@@ -179,7 +179,9 @@ def _static_convergence_text(rows, conv):
         rs = [r for r in rows if r["sequence"] == seq]
         if len(rs) >= 3:  # is the change shrinking? (a geometric rate q leaves q / (1 - q) x the last change)
             q = [rs[-1][f"change_{n}_pct"] / rs[-2][f"change_{n}_pct"] for n in names]
-            if max(q) > 0.8:
+            if min(q) < 0:
+                line += " The change changes sign between the last levels (not monotone)."
+            elif max(q) > 0.8:
                 line += (" The change is not shrinking: the previous one was "
                          + ", ".join(f"{abs(rs[-2][f'change_{n}_pct']):.1f}" for n in names)
                          + " % (T11, T7, T4), the last " + ", ".join(f"{abs(rs[-1][f'change_{n}_pct']):.1f}"
@@ -254,6 +256,20 @@ def _static_convergence_text(rows, conv):
                  + "; row sums " + ", ".join(f"{sum(row):.0f}" for row in kmat) + " against the all-rings run's "
                  + ", ".join(f"{last[f'k_all_{n}']:.0f}" for n in names)
                  + " (the contact set differs when every ring pushes, so superposition is not exact)."]
+        for seq in dict.fromkeys(r["sequence"] for r in rows):  # the same levels with slower growth
+            if not seq.startswith(best + " growth "):
+                continue
+            pairs = [(r, b) for r in rows if r["sequence"] == seq for b in rows
+                     if b["sequence"] == best and b["h_fine_mm"] == r["h_fine_mm"]]
+            if pairs:
+                r, b = pairs[-1]
+                text += ["", f"What the h_fine sequence does not refine: with cells growing at {seq.split()[-1]} "
+                             f"instead of 0.3 per metre away from the pads (the transition region refined too; "
+                             f"{r['mesh']}, {r['n_vertices']:.0f} vertices against {b['n_vertices']:.0f}) the one-ring "
+                             f"stiffness changes by " + ", ".join(f"{100 * (r[f'k_{n}'] / b[f'k_{n}'] - 1):+.1f}"
+                                                                  for n in names)
+                         + " % (T11, T7, T4): a part of the discretisation error that the level-to-level change "
+                           "does not contain."]
         rs = [r for r in rows if r["sequence"] == best]
         if len(rs) >= 3:
             ext = [_richardson([r["h_fine_mm"] for r in rs[-3:]], [r[f"k_{n}"] for r in rs[-3:]]) for n in names]
