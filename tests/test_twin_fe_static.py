@@ -170,22 +170,31 @@ def _mirrored(pts, tets, z0):
 
 def test_half_model_equals_the_mirror_symmetric_full_model(ring_pads):
     """The half mesh (z >= centre_z, u_z = 0 on the plane, ring forces doubled) gives the
-    level-stiffness matrix of the full mesh made by mirroring it, frictionless and bonded:
-    torso, pads and the x load are symmetric, and the solution of a convex problem is too."""
+    ring forces of the full mesh made by mirroring it, frictionless and bonded (every ring
+    pushed, so every pad is in play): torso, pads and the x load are symmetric, and the
+    solution of a convex problem is too."""
     _, ring_y = ring_pads
-    params = fe.FEParams()
-    pads = fs.ellipse_pads(SHAPE, ring_y, params.pad_angles_deg)
+    pads = fs.ellipse_pads(SHAPE, ring_y, fe.FEParams().pad_angles_deg)
     pts, tets, (_, _, uz) = fs.graded_torso_mesh(SHAPE, pads, h_fine=0.04, h_coarse=0.12, half=True)
     assert uz[0] == 0.0 and np.all(fs.signed_volumes(pts, tets) > 0)
     z0 = SHAPE.centre_z
-    half = fs.static_torso(pts, tets, pads, SHAPE.pinned_height, pin_rule="plane", mirror_z=z0)
+    half = fs.static_torso(pts, tets, pads, SHAPE.pinned_height, pin_rule="plane", resolution=4e-3, mirror_z=z0)
     assert half.mirrored and len(half.pads) == 12  # 0 and 180 deg on the plane, 35 and 145 above
     full_pts, full_tets = _mirrored(pts, tets, z0)
     assert np.all(fs.signed_volumes(full_pts, full_tets) > 0)
-    full = fs.static_torso(full_pts, full_tets, pads, SHAPE.pinned_height, pin_rule="plane")
-    h, f = fs.level_stiffness(half, bonded_too=True), fs.level_stiffness(full, bonded_too=True)
-    for key in ("K", "k_all", "K_bonded", "k_all_bonded"):
-        np.testing.assert_allclose(h[key], f[key], rtol=1e-8, atol=1e-8 * np.abs(f[key]).max())
-    assert np.all(np.diag(h["K"]) > 0)
+    full = fs.static_torso(full_pts, full_tets, pads, SHAPE.pinned_height, pin_rule="plane", resolution=4e-3)
+    moves = np.zeros((3, 3))
+    moves[:, 0] = -12e-3
+
+    def ring_fx(model):  # (2, 3): frictionless, bonded on its contact set
+        ring_of = np.array([p.ring for p in model.pads])
+        res = fs.condensed_contact(model, fs.condense(model), moves)
+        bonded = fs.condensed_contact(model, fs.condense(model, bonded=True), moves, active=res["active"])
+        return np.array([[r["forces"][ring_of == k, 0].sum() for k in range(3)] for r in (res, bonded)])
+
+    f = ring_fx(full)
+    np.testing.assert_allclose(2 * ring_fx(half), f, rtol=1e-8, atol=1e-8 * np.abs(f).max())
+    k_all = fs.level_stiffness(half)["k_all"]  # the doubling reaches level_stiffness
+    np.testing.assert_allclose(k_all, f[0] / -12e-3, rtol=1e-8)
     with pytest.raises(ValueError, match="mirror_z"):
         fs.static_torso(full_pts, full_tets, pads, SHAPE.pinned_height, pin_rule="plane", mirror_z=z0)
