@@ -166,7 +166,7 @@ def _static_convergence_text(rows, conv):
             "change_T4_pct", "k_bonded_T11", "k_bonded_T7", "k_bonded_T4", "k_all_T11", "k_all_T7", "k_all_T4",
             "runtime_s"]
     verdicts, worst = {}, {}
-    for seq in ("uniform", "graded"):
+    for seq in ("uniform", "graded", "half"):
         rs = [r for r in rows if r["sequence"] == seq]
         if len(rs) < 2:
             continue
@@ -174,9 +174,23 @@ def _static_convergence_text(rows, conv):
         verdicts[seq] = (rs[-2]["mesh"], rs[-1]["mesh"], worst[seq] < 5.0)
     lines = []
     for seq, (a, b, ok) in verdicts.items():
-        lines.append(f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
-                     f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
-    best = "graded" if "graded" in verdicts else next(iter(verdicts), None)
+        line = (f"{seq}: largest one-ring change between the last two levels ({a} -> {b}) "
+                f"{worst[seq]:.1f} %: {'converged (< 5 %)' if ok else 'NOT converged (>= 5 %)'}.")
+        rs = [r for r in rows if r["sequence"] == seq]
+        if len(rs) >= 3:  # is the change shrinking? (a geometric rate q leaves q / (1 - q) x the last change)
+            q = [rs[-1][f"change_{n}_pct"] / rs[-2][f"change_{n}_pct"] for n in names]
+            if min(q) < 0:
+                line += " The change changes sign between the last levels (not monotone)."
+            elif max(q) > 0.8:
+                line += (" The change is not shrinking: the previous one was "
+                         + ", ".join(f"{abs(rs[-2][f'change_{n}_pct']):.1f}" for n in names)
+                         + " % (T11, T7, T4), the last " + ", ".join(f"{abs(rs[-1][f'change_{n}_pct']):.1f}"
+                                                                   for n in names)
+                         + " % (ratio " + ", ".join(f"{x:.2f}" for x in q) + "), so the last change understates "
+                         "the distance to the limit (at a steady ratio q that distance is q / (1 - q) x the last "
+                         "change).")
+        lines.append(line)
+    best = next((s for s in ("half", "graded") if s in verdicts), next(iter(verdicts), None))
     text = [_md_table(rows, cols), "",
             "Static FE (`twin/fe_static.py`): the same torso, material, weightless body and pinning, as linear "
             "elasticity on the same linear tetrahedra (scipy.sparse), each pad a rigid flat punch tied to the surface "
@@ -186,7 +200,13 @@ def _static_convergence_text(rows, conv):
             "k_bonded ties the tangential displacement too (no slip) on the same contact set; k_all moves every "
             "ring. \"uniform\" is the MuJoCo study's own meshes, pads and pinning; \"graded\" is locally refined "
             "(cells of h_fine over the pads and the surface under them, growing to h_coarse elsewhere; a node plane "
-            "at the pinned height). change = against the previous level of the same sequence.", ""]
+            "at the pinned height). \"half\" is the same graded meshes of the half z >= centre_z only: torso, pads "
+            "(+-35, 0, 180, 145/215 deg) and the x load are mirror-symmetric about that plane, so u_z = 0 on it and "
+            "the ring forces count twice (exact: a test checks it against the mirrored full mesh); half the unknowns, "
+            "so one level finer (3.5 mm) fits. Its meshes are not those of \"graded\" (the grading starts at the "
+            "plane, and the tetrahedra's split is not mirror-symmetric on a full mesh), so the two sequences differ "
+            "level by level and converge to the same limit. change = against the previous level of the same "
+            "sequence.", ""]
     text += lines
     if conv is not None:
         both = [(m, r) for m in conv for r in rows if r["sequence"] == "uniform" and r["mesh"] == m["mesh"]]
@@ -236,6 +256,20 @@ def _static_convergence_text(rows, conv):
                  + "; row sums " + ", ".join(f"{sum(row):.0f}" for row in kmat) + " against the all-rings run's "
                  + ", ".join(f"{last[f'k_all_{n}']:.0f}" for n in names)
                  + " (the contact set differs when every ring pushes, so superposition is not exact)."]
+        for seq in dict.fromkeys(r["sequence"] for r in rows):  # the same levels with slower growth
+            if not seq.startswith(best + " growth "):
+                continue
+            pairs = [(r, b) for r in rows if r["sequence"] == seq for b in rows
+                     if b["sequence"] == best and b["h_fine_mm"] == r["h_fine_mm"]]
+            if pairs:
+                r, b = pairs[-1]
+                text += ["", f"What the h_fine sequence does not refine: with cells growing at {seq.split()[-1]} "
+                             f"instead of 0.3 per metre away from the pads (the transition region refined too; "
+                             f"{r['mesh']}, {r['n_vertices']:.0f} vertices against {b['n_vertices']:.0f}) the one-ring "
+                             f"stiffness changes by " + ", ".join(f"{100 * (r[f'k_{n}'] / b[f'k_{n}'] - 1):+.1f}"
+                                                                  for n in names)
+                         + " % (T11, T7, T4): a part of the discretisation error that the level-to-level change "
+                           "does not contain."]
         rs = [r for r in rows if r["sequence"] == best]
         if len(rs) >= 3:
             ext = [_richardson([r["h_fine_mm"] for r in rs[-3:]], [r[f"k_{n}"] for r in rs[-3:]]) for n in names]
