@@ -181,9 +181,17 @@ from ._identification import identify_eq40 as identify_eq40
 from ._identification import identify_least_squares as identify_least_squares
 from ._identification import identify_output_error as identify_output_error
 from ._identification import identify_rls as identify_rls
+from ._identification import OUTPUT_ERROR_METHODS as OUTPUT_ERROR_METHODS
 from ._identification import output_error_loss as output_error_loss
 from ._identification import predicted_force as predicted_force
 from ._identification import regressor as regressor
+from ._patient_tuning import TuningResult as TuningResult
+from ._patient_tuning import TuningTargets as TuningTargets
+from ._patient_tuning import identified_model as identified_model
+from ._patient_tuning import tune_feedforward as tune_feedforward
+from ._patient_tuning import tuned_controller as tuned_controller
+from ._patient_tuning import tuning_loss as tuning_loss
+from ._patient_tuning import tuning_terms as tuning_terms
 from ._identification import torso_rls_init as torso_rls_init
 from ._identification import torso_rls_update as torso_rls_update
 from ._identification import with_torso_x as with_torso_x

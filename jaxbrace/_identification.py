@@ -14,8 +14,9 @@ actuator forces it commanded, each period. Four estimators work on the same reco
   (stiffness only; the damping and inertial force the line ignores bias k).
 * `identify_output_error`: simulate the calibration closed loop (`jb.simulate`, ideal
   sensors) with candidate torso parameters and fit the simulated x force to the measured
-  one by L-BFGS (optax) through the differentiable rollout; Gauss-Newton information from
-  the forward-mode Jacobian of the simulated force.
+  one through the differentiable rollout: Levenberg-Marquardt on the forward-mode Jacobian
+  of the simulated force (9 tangents; default), or L-BFGS (optax) through the reverse-mode
+  rollout; Gauss-Newton information from the same Jacobian.
 * `torso_rls_init` / `torso_rls_update` (`identify_rls` over a record): the RLS of
   `jaxbrace._rls` on the torso-side regressor [a, v, x - rest] (not the controller's
   error), the online estimator an adaptive feedforward needs.
@@ -215,21 +216,50 @@ def output_error_loss(theta, record: CalibrationRecord, params, scenario, noise_
     return 0.5 * jnp.mean(resid**2)
 
 
+def _output_error_identification(theta, jac, resid, noise_std) -> Identification:
+    """Identification from the fitted theta (3, 3), the Jacobian d F_pred / d theta (n, 3, 9)
+    and the residual (n, 3) at theta: Gauss-Newton information J^T J / sigma^2."""
+    n = resid.shape[0]
+    sigma_res = jnp.sqrt(jnp.sum(resid**2, axis=0) / jnp.maximum(n - 3, 1))
+    sigma = sigma_res if noise_std is None else jnp.broadcast_to(jnp.asarray(noise_std, jnp.float64), (3,))
+    # information of all nine parameters (rings couple through the brace), then per ring
+    jw = jac / sigma[None, :, None]
+    info9 = jnp.einsum("nri,nrj->ij", jw, jw)
+    info = jnp.stack([info9[3 * r:3 * r + 3, 3 * r:3 * r + 3] for r in range(3)])
+    stderr, corr, condition = _information_summary(info, theta, sigma)
+    return _identification(theta, stderr, corr, condition, sigma, jnp.zeros(3))
+
+
+OUTPUT_ERROR_METHODS = ("gauss_newton", "lbfgs")
+
+
 def identify_output_error(record: CalibrationRecord, params, scenario, theta0, noise_std=None,
-                          max_iters: int = 10) -> Identification:
-    """Output-error fit of theta (3, 3) by L-BFGS (optax.lbfgs, zoom line search) from theta0.
+                          max_iters: int = 10, method: str = "gauss_newton") -> Identification:
+    """Output-error fit of theta (3, 3) [M, C, K] per ring from theta0, a fixed number of
+    iterations (vmappable over patients).
 
     params, scenario: the calibration run as the identifier knows it (brace, controller,
     reference, horizon; the torso's other DOFs as configured); record: its measurement.
-    The optimiser works on theta / THETA_SCALE. noise_std None = the residual's std.
-    Standard errors from the Gauss-Newton information J^T J / sigma^2, J = d F_pred / d theta
-    (forward mode). A fixed number of iterations keeps it vmappable over patients.
+    method "gauss_newton" (default): Levenberg-Marquardt on the 9 parameters, each iteration
+    one forward-mode Jacobian d F_pred / d theta (9 tangents of the rollout, no reverse pass)
+    and a 9 x 9 solve, in log coordinates (positive parameters); a step that raises the
+    residual is rejected and the damping raised (x10), an accepted one lowers it (/10).
+    max_iters Jacobians. "lbfgs": optax.lbfgs (zoom
+    line search) on the mean squared residual through the reverse-mode rollout (use
+    scenario.remat=True), max_iters L-BFGS steps; ~100x the cost per patient.
+    Both work on theta / THETA_SCALE. noise_std None = the residual's std. Standard errors
+    from the Gauss-Newton information J^T J / sigma^2 at the estimate.
     """
-    import optax
-
-    n = record.force.shape[0]
-
+    if method not in OUTPUT_ERROR_METHODS:
+        raise ValueError(f"output-error method {method!r} is not one of {OUTPUT_ERROR_METHODS}")
     scale = jnp.asarray(THETA_SCALE)
+    sc = scenario._replace(remat=scenario.remat and method == "lbfgs")
+    pred = lambda th: predicted_force(th.reshape(3, 3), params, sc)
+    if method == "gauss_newton":
+        theta, jac, resid = _levenberg_marquardt(record.force, pred, theta0, scale, max_iters)
+        return _output_error_identification(theta, jac, resid, noise_std)
+
+    import optax
 
     def loss_u(u):
         return output_error_loss(u * scale, record, params, scenario)
@@ -247,17 +277,54 @@ def identify_output_error(record: CalibrationRecord, params, scenario, theta0, n
     with jax.numpy_dtype_promotion("standard"):  # optax's counters are int32
         u, _ = jax.lax.fori_loop(0, max_iters, body, (u0, opt.init(u0)))
     theta = u * scale
-    pred = lambda th: predicted_force(th.reshape(3, 3), params, scenario)
     jac = jax.jacfwd(pred)(theta.reshape(-1))  # (n, 3, 9)
     resid = record.force - pred(theta.reshape(-1))
-    sigma_res = jnp.sqrt(jnp.sum(resid**2, axis=0) / jnp.maximum(n - 3, 1))
-    sigma = sigma_res if noise_std is None else jnp.broadcast_to(jnp.asarray(noise_std, jnp.float64), (3,))
-    # information of all nine parameters (rings couple through the brace), then per ring
-    jw = jac / sigma[None, :, None]
-    info9 = jnp.einsum("nri,nrj->ij", jw, jw)
-    info = jnp.stack([info9[3 * r:3 * r + 3, 3 * r:3 * r + 3] for r in range(3)])
-    stderr, corr, condition = _information_summary(info, theta, sigma)
-    return _identification(theta, stderr, corr, condition, sigma, jnp.zeros(3))
+    return _output_error_identification(theta, jac, resid, noise_std)
+
+
+LM_DAMPING0 = 1e-2  # initial Levenberg-Marquardt damping (relative to diag(J^T J))
+LM_FLOOR = 1e-3  # a start below this fraction of THETA_SCALE is lifted to it (log coordinates)
+
+
+def _levenberg_marquardt(force, pred, theta0, scale, iters):
+    """Levenberg-Marquardt on min |force - pred(theta)|^2 in log coordinates,
+    theta = scale * exp(u) (every parameter stays positive), from theta0 (3, 3).
+
+    A calibration move that cannot identify M (the designed one: 0.5 kg x a few m/s^2 is
+    below the force noise) leaves a flat, noise-driven valley along M; in linear coordinates
+    Gauss-Newton steps there reach a negative torso mass and the rollout blows up (cost
+    1e13), in log coordinates M only shrinks towards 0. pred: theta (9,) -> (n, 3). Returns
+    (theta (3, 3), J (n, 3, 9) = d pred / d theta and the residual (n, 3), both at the
+    returned theta). Fixed iteration count: iters evaluations of the prediction and its
+    forward-mode Jacobian (the start, then one candidate per iteration).
+    """
+    s9 = jnp.tile(scale, 3)  # theta.reshape(-1) is ring-major: [M, C, K] of B, then C, then D
+
+    def evaluate(u):
+        th = s9 * jnp.exp(u)
+        jac, f = jax.jacfwd(lambda t: (lambda y: (y, y))(pred(t)), has_aux=True)(th)
+        r = force - f
+        return jnp.sum(r**2), jac, r  # jac = d pred / d theta; in u it is jac * theta
+
+    def body(carry, _):
+        u, cost, jac, r, lam = carry
+        jm = (jac * (s9 * jnp.exp(u))).reshape(-1, 9)
+        jtj = jm.T @ jm
+        g = jm.T @ r.reshape(-1)
+        d = jnp.diag(jtj) + 1e-12 * jnp.max(jnp.diag(jtj))  # a parameter at ~0 (flat column) keeps a floor
+        step = solve_spd(jtj + lam * jnp.diag(d), g)
+        u_new = u + step
+        cost_new, jac_new, r_new = evaluate(u_new)
+        better = cost_new < cost  # nan compares False: rejected
+        pick = lambda a, b: jnp.where(better, a, b)
+        return (pick(u_new, u), pick(cost_new, cost), pick(jac_new, jac), pick(r_new, r),
+                jnp.where(better, lam / 10, lam * 10)), None
+
+    u0 = jnp.log(jnp.maximum(theta0.reshape(-1) / s9, LM_FLOOR))
+    cost0, jac0, r0 = evaluate(u0)
+    (u, _, jac, r, _), _ = jax.lax.scan(body, (u0, cost0, jac0, r0, jnp.asarray(LM_DAMPING0)), None,
+                                        length=max(iters - 1, 0))
+    return (s9 * jnp.exp(u)).reshape(3, 3), jac, r
 
 
 # --- online: RLS on the torso-side regressor -----------------------------------------------------

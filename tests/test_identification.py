@@ -115,5 +115,21 @@ def test_output_error_recovers_noise_free_stiffness(calibration):
     p, sc, rec = calibration
     known = p._replace(torso=jb.load_torso())
     start = jnp.asarray(_true(p.torso)) * jnp.array([1.0, 1.05, 1.05])
-    ident = jb.identify_output_error(rec, known, sc, start, max_iters=15)
+    ident = jb.identify_output_error(rec, known, sc, start, max_iters=15, method="lbfgs")
     np.testing.assert_allclose(ident.theta[:, 2], _true(p.torso)[:, 2], rtol=1e-4)
+
+
+@pytest.mark.slow  # ~95 s on 2 loaded cores (the fixture and the jacfwd compile)
+def test_output_error_gauss_newton_recovers_noise_free_parameters(calibration):
+    """Levenberg-Marquardt (forward-mode Jacobian): all nine parameters to 1e-6 from 5 %
+    off (the mass 20 % off), in 6 Jacobians; the Fisher errors scale with the noise."""
+    p, sc, rec = calibration
+    sc = sc._replace(n_steps=150)
+    rec = jax.tree.map(lambda a: a[:150] if jnp.ndim(a) else a, rec)
+    known = p._replace(torso=jb.load_torso())
+    start = jnp.asarray(_true(p.torso)) * jnp.array([1.2, 1.05, 0.95])
+    ident = jb.identify_output_error(rec, known, sc, start, noise_std=1.0, max_iters=6)
+    np.testing.assert_allclose(ident.theta, _true(p.torso), rtol=1e-6)
+    assert np.all(ident.identifiable[:, 1:])
+    again = jb.identify_output_error(rec, known, sc, start, noise_std=3.0, max_iters=6)
+    np.testing.assert_allclose(again.stderr, 3 * ident.stderr, rtol=1e-9)

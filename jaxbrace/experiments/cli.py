@@ -37,7 +37,7 @@ COMMANDS = {
 }
 STREAMED = ("mc", "sweep")  # the commands that join a multi-process job
 
-PATIENT_JOBS = ("design", "identify", "control", "mc", "fe", "report", "all")
+PATIENT_JOBS = ("design", "identify", "control", "mc", "fe", "tune", "report", "all")
 
 
 def _version() -> str:
@@ -160,7 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "patient":
             p.add_argument("job", nargs="?", default="all", choices=PATIENT_JOBS,
                            help="design | identify | control | mc (each runs the steps before it too) | "
-                           "fe | report | all (= mc; the default)")
+                           "fe | tune (the per-patient tuning stage alone, on an existing summary) | report | all (= mc + "
+                           "tune; the default)")
             p.add_argument("--resume", action="store_true", help="keep the identification and 2 N "
                            "control results of summary.json, run the later stages")
         p.add_argument("--out", type=out_root, default=Path("results"),

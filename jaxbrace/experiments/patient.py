@@ -35,8 +35,12 @@ CAL_STEPS = 500  # calibration window (s = steps * dt): move + hold
 CONTROL_STEPS = 2500  # the paper's 2 s move and 0.5 s of hold (the feedforward loop settles in ~0.5 s)
 FORCE_COMPONENTS = (0, 1, 2, 6, 7, 8, 12, 13, 14)  # force (not torque) entries of the wrench
 METHODS = ("least_squares", "eq40", "output_error", "rls")
-OE_ITERS = 6
+OE_ITERS = 5  # Levenberg-Marquardt Jacobians per patient (the start + 4 candidates)
 CHUNK = 50
+TUNE_ITERS = 3  # Adam steps of the per-patient feedforward tuning (plus one evaluation)
+TUNE_LR = 0.02  # on log factors: ~2 % per step
+TUNE_CHUNK = 20
+TUNE_SEED0 = 20_000  # noise seeds of the tuning rollouts (the evaluation uses 10_000 + i)
 
 
 # --- setup -----------------------------------------------------------------------------------
@@ -84,8 +88,11 @@ def batched(fn, tree, chunk=CHUNK, log=None, what=""):
             part = jax.tree.map(lambda a: jnp.concatenate([a, jnp.broadcast_to(a[:1], (chunk - m,) + a.shape[1:])]), part)
         out = jax.device_get(fn(jb.shard_batch(part)))
         outs.append(jax.tree.map(lambda a: np.asarray(a)[:m], out))
-        if log is not None and i == 0:
-            log(f"  {what}: first chunk of {chunk} in {time.perf_counter() - t0:.1f} s (incl. compile)")
+        if log is not None and (i == 0 or n > 4 * chunk):
+            el = time.perf_counter() - t0
+            done = min(i + chunk, n)
+            log(f"  {what}: {done}/{n} patients in {el:.1f} s" + (" (incl. compile)" if i == 0 else
+                f", ~{el / done * (n - done):.0f} s to go"))
     res = jax.tree.map(lambda *a: np.concatenate(a), *outs)
     if log is not None:
         log(f"  {what}: {n} patients in {time.perf_counter() - t0:.1f} s")
@@ -415,10 +422,70 @@ def control_summary(res):
                 diverged=int(np.sum(res["status"] == jb.STATUS_DIVERGED)), n=int(ok.size))
 
 
+def _tune_stage(base, scenario, torsos, ref, cfg, n_tune, summary, out, log):
+    """Identify (least squares, the same calibration seeds as the identification stage) and
+    tune the first n_tune patients, then control them with the tuned and the untuned
+    identified feedforward; adds control.ff_tuned to summary and its histograms."""
+    tor_t = jax.tree.map(lambda a: a[:n_tune], torsos)
+    ids_t, _, _ = identify_population(base, scenario, tor_t, ref, FORCE_NOISE_N, cfg, log, methods=("least_squares",))
+    ls = ids_t["least_squares"]
+    tuned, tune_info = tune_population(base, scenario, ls, cfg, FORCE_NOISE_N, log)
+    res_t = control_population(base, scenario, tor_t, tuned, "pic_feedforward", FORCE_NOISE_N, log, "ff_tuned")
+    untuned = broadcast(base.controller, n_tune)._replace(
+        feedforward=feedforward_theta(ls, population_theta(base.torso, cfg)))
+    res_u = control_population(base, scenario, tor_t, untuned, "pic_feedforward", FORCE_NOISE_N, log,
+                               "ff_identified (same patients)")
+    summary.setdefault("control", {})["ff_tuned"] = dict(control_summary(res_t), tuning=tune_info,
+                                                         untuned_same_patients=control_summary(res_u))
+    hist = {}
+    if (out / "control_histograms.npz").exists():
+        with np.load(out / "control_histograms.npz") as z:
+            hist = {k: z[k] for k in z.files}
+    hist["ff_tuned_final_error_mm"] = np.max(res_t["final_error_mm"], -1)
+    hist["ff_tuned_peak_pressure_kpa"] = np.max(res_t["peak_pressure_kpa"], -1)
+    save_npz(out / "control_histograms.npz", **hist)
+    write_json(out / "summary.json", summary)
+    log(f"  ff_tuned: fraction meeting {summary['control']['ff_tuned']['fraction_meeting']:.3f} "
+        f"(untuned, same patients: {summary['control']['ff_tuned']['untuned_same_patients']['fraction_meeting']:.3f})")
+
+
+def tune_population(base, scenario, ident, cfg, noise_std, log, iters=TUNE_ITERS, seed0=TUNE_SEED0):
+    """Per patient: `jb.tune_feedforward` of PIC + feedforward on the identified torso
+    (ident: least-squares Identification (n, ...); never the true parameters), the sensors'
+    force noise with seeds of its own. Returns (ControllerParams (n, ...), a summary dict)."""
+    th = feedforward_theta(ident, population_theta(base.torso, cfg))
+    n = th.shape[0]
+    p = with_force_noise(base, noise_std)._replace(controller=base.controller._replace(feedforward=th[0]))
+    batch = broadcast(p, n)._replace(seed=jnp.asarray(seed0 + np.arange(n), dtype=jnp.uint32))
+    sc = scenario._replace(controller="pic_feedforward", n_steps=CONTROL_STEPS, remat=True)
+    targets = jb.TuningTargets(jnp.asarray(POSITION_TOL * MOVE_M), jnp.asarray(PRESSURE_LIMIT_KPA))
+    hold_from = int(round(float(base.reference.move_duration) / scenario.dt))
+    key = ("tune", sc, iters, hold_from)
+    if key not in _CACHE:
+        _CACHE[key] = jax.jit(jax.vmap(lambda pp, t: jb.tune_feedforward(
+            pp, sc, t, targets, SETTLE_STEPS, hold_from, iters=iters, learning_rate=TUNE_LR)))
+    fn = _CACHE[key]
+    t0 = time.perf_counter()
+    res = batched(lambda a: fn(*a), (batch, th), chunk=TUNE_CHUNK, log=log, what="tune feedforward")
+    seconds = time.perf_counter() - t0
+    ctrl = jax.tree.map(jnp.asarray, res.controller)
+    factors = np.exp(np.asarray(res.u))  # (n, 3, 6)
+    names = ("desired_mass", "desired_damping", "desired_stiffness", "ff_mass", "ff_damping", "ff_stiffness")
+    info = dict(iterations=iters, learning_rate=TUNE_LR, n_patients=n, seconds=seconds, seconds_per_patient=seconds / n,
+                loss_initial_median=float(np.median(res.loss_initial)), loss_final_median=float(np.median(res.loss_final)),
+                loss_reduction_median=float(np.median(1 - np.asarray(res.loss_final) / np.asarray(res.loss_initial))),
+                fraction_loss_lowered=float(np.mean(np.asarray(res.loss_final) < np.asarray(res.loss_initial))),
+                factor_median={k: float(np.median(factors[..., j])) for j, k in enumerate(names)},
+                factor_p5={k: float(np.percentile(factors[..., j], 5)) for j, k in enumerate(names)},
+                factor_p95={k: float(np.percentile(factors[..., j], 95)) for j, k in enumerate(names)})
+    log(f"  tuning: loss median {info['loss_initial_median']:.3g} -> {info['loss_final_median']:.3g}")
+    return ctrl, info
+
+
 # --- the jobs ------------------------------------------------------------------------------------
 
 CONTROLLER_ORDER = ("pic", "npic_set1", "npic_tuned", "ff_population", "ff_eq40", "ff_identified",
-                    "adaptive", "ff_true")
+                    "adaptive", "ff_true")  # ff_tuned: its own stage after the output-error one
 VARIANT_CONTROLLERS = ("ff_population", "ff_identified", "adaptive", "ff_true")
 
 
@@ -444,7 +511,9 @@ def _ident_json(ids, theta_true, peak):
 
 def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None, log=print,
                 n_patients=None, n_output_error=None, resume=False):
-    """Run `job` (identify | design | control | mc | fe | report | all); writes OUT/patient/.
+    """Run `job` (identify | design | control | mc | fe | tune | report | all); writes OUT/patient/.
+
+    tune: only the per-patient tuning stage (ff_tuned) on an existing summary.json.
 
     resume: keep the identification and 2 N control results of summary.json (same number of
     patients) and run only the stages after them."""
@@ -477,7 +546,8 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
     if seed is not None:
         cfg["patients"]["seed"] = int(seed)
     n = n_patients or (20 if quick else int(cfg["monte_carlo"]["n_patients"]))
-    n_oe = min(n, n_output_error or (2 if quick else 20))
+    n_oe = min(n, n_output_error or n)
+    n_tune = min(n, 4 if quick else 200)
     n_base = min(n, 10 if quick else 200)  # PIC / NPIC: their 44 % shortfall is known (results/tuning)
     n_var = min(n, 10 if quick else 200)
     base, scenario = setup.params, setup.scenario
@@ -487,7 +557,8 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         contact_area_m2=jb.CONTACT_AREA_M2, position_tol_mm=POSITION_TOL * MOVE_M * 1e3,
         force_noise_n=FORCE_NOISE_N, noise_levels=list(NOISE_LEVELS), wrong_mass_factor=WRONG_MASS_FACTOR,
         calibration_steps=CAL_STEPS, control_steps=CONTROL_STEPS, settle_steps=SETTLE_STEPS,
-        output_error_iterations=OE_ITERS, patients=cfg["patients"], quick=quick)
+        output_error_iterations=OE_ITERS, output_error_method="gauss_newton", n_patients_tuned=n_tune,
+        tune_iterations=TUNE_ITERS, tune_learning_rate=TUNE_LR, patients=cfg["patients"], quick=quick)
 
     # design
     design = design_calibration(cfg, base.torso, dt=scenario.dt)
@@ -505,6 +576,15 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
 
     torsos = sample_torsos(base.torso, n, cfg)
     theta_true = true_theta(torsos)
+    if job == "tune":
+        if "control" not in summary:
+            raise JobError(f"needs {summary_path} with the control results: run `jaxbrace patient all` first")
+        summary["config"]["n_patients_tuned"] = n_tune
+        _tune_stage(base, scenario, torsos, ref, cfg, n_tune, summary, out, log)
+        from .patient_report import write_report
+
+        write_report(out, summary, log=log)
+        return summary
     done = (resume and summary.get("config", {}).get("n_patients") == n and "control" in summary
             and "ff_true" in summary["control"] and (out / "identification_errors.npz").exists())
     if done:
@@ -571,18 +651,25 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
                                              control={k: control[k] for k in VARIANT_CONTROLLERS})
     save()
 
-    # output error last (the costliest: a reverse-mode rollout per L-BFGS step per patient)
+    # output error (the costliest identification: OE_ITERS forward-mode Jacobians of the
+    # calibration rollout per patient)
     sub = jax.tree.map(lambda a: a[:n_oe], torsos)
+    t_oe = time.perf_counter()
     ids_oe, peak_oe, _ = identify_population(base, scenario, sub, ref, FORCE_NOISE_N, cfg, log,
                                              methods=("least_squares", "output_error"))
+    t_oe = time.perf_counter() - t_oe
     oe = ident_summary({"output_error": ids_oe["output_error"]}, theta_true[:n_oe], peak_oe)["output_error"]
     oe["least_squares_same_patients_k_rel_err_median"] = float(
         np.median(k_errors(ids_oe["least_squares"], theta_true[:n_oe])))
     oe["least_squares_same_patients_k_rel_err_p95"] = float(
         np.percentile(k_errors(ids_oe["least_squares"], theta_true[:n_oe]), 95))
+    oe.update(method="gauss_newton", iterations=OE_ITERS, seconds=t_oe, seconds_per_patient=t_oe / n_oe)
     summary["identification"]["output_error"] = oe
     errs["output_error"] = k_errors(ids_oe["output_error"], theta_true[:n_oe])
     save_npz(out / "identification_errors.npz", **errs)
+    save()
+
+    _tune_stage(base, scenario, torsos, ref, cfg, n_tune, summary, out, log)
     if fe_path.exists():
         summary["fe"] = json.loads(fe_path.read_text())
     elif "fe" not in summary:
