@@ -547,7 +547,7 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         cfg["patients"]["seed"] = int(seed)
     n = n_patients or (20 if quick else int(cfg["monte_carlo"]["n_patients"]))
     n_oe = min(n, n_output_error or n)
-    n_tune = min(n, 4 if quick else 200)
+    n_tune = min(n, 4) if quick else n
     n_base = min(n, 10 if quick else 200)  # PIC / NPIC: their 44 % shortfall is known (results/tuning)
     n_var = min(n, 10 if quick else 200)
     base, scenario = setup.params, setup.scenario
