@@ -498,6 +498,16 @@ def save_npz(path, **arrays):
     write_bytes_atomic(path, buf.getvalue())
 
 
+def _impedance_config(config_dir):
+    """The configured desired impedance (per ring lists) and control period, for the report."""
+    setup = jb.load_setup(config_dir)
+    c = setup.params.controller
+    return dict(desired_impedance=dict(mass_kg=np.asarray(c.desired_mass).tolist(),
+                                       damping_ns_per_m=np.asarray(c.desired_damping).tolist(),
+                                       stiffness_n_per_m=np.asarray(c.desired_stiffness).tolist()),
+                dt_s=float(setup.scenario.dt))
+
+
 def _tuned_gains(out_root: Path):
     path = Path(out_root) / "tuning" / "summary.json"
     if not path.exists():
@@ -531,6 +541,8 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         if (out / "fe.json").exists():
             summary["fe"] = json.loads((out / "fe.json").read_text())
             save()
+        summary["config"].update(_impedance_config(config_dir))
+        save()
         from .patient_report import write_report
 
         write_report(out, summary, log=log)
@@ -558,7 +570,7 @@ def run_patient(job, out_root="results", config_dir=None, quick=False, seed=None
         force_noise_n=FORCE_NOISE_N, noise_levels=list(NOISE_LEVELS), wrong_mass_factor=WRONG_MASS_FACTOR,
         calibration_steps=CAL_STEPS, control_steps=CONTROL_STEPS, settle_steps=SETTLE_STEPS,
         output_error_iterations=OE_ITERS, output_error_method="gauss_newton", n_patients_tuned=n_tune,
-        tune_iterations=TUNE_ITERS, tune_learning_rate=TUNE_LR, patients=cfg["patients"], quick=quick)
+        tune_iterations=TUNE_ITERS, tune_learning_rate=TUNE_LR, **_impedance_config(config_dir), patients=cfg["patients"], quick=quick)
 
     # design
     design = design_calibration(cfg, base.torso, dt=scenario.dt)

@@ -13,7 +13,7 @@ from .files import write_bytes_atomic, write_text_atomic
 
 METHOD_LABELS = {"least_squares": "least squares F on [x'', x', x] (equation error)",
                  "eq40": "paper's route: Eq. (40) + line F_x = k x + b",
-                 "output_error": "output error through the rollout (L-BFGS)",
+                 "output_error": "output error through the rollout (Levenberg-Marquardt)",
                  "rls": "online torso-side RLS (over the calibration)"}
 CONTROLLER_LABELS = {"pic": "PIC (paper)", "npic_set1": "NPIC gain set 1 (paper)",
                      "npic_tuned": "NPIC, tuned K1-K3 (results/tuning)",
@@ -21,7 +21,8 @@ CONTROLLER_LABELS = {"pic": "PIC (paper)", "npic_set1": "NPIC gain set 1 (paper)
                      "ff_eq40": "PIC + feedforward, K^ from the paper's route (Eq. 40)",
                      "ff_identified": "PIC + feedforward, offline-identified (least squares)",
                      "adaptive": "PIC + adaptive feedforward (online torso RLS from the population mean)",
-                     "ff_true": "PIC + feedforward, true parameters (ceiling)"}
+                     "ff_true": "PIC + feedforward, true parameters (ceiling)",
+                     "ff_tuned": "PIC + feedforward, gradient-tuned per patient on the identified torso"}
 
 
 def _savefig(fig, out: Path, name: str, made: list):
@@ -97,6 +98,59 @@ def _f(x, nd=3):
     if abs(x) != 0 and (abs(x) < 1e-3 or abs(x) >= 1e5):
         return f"{x:.2e}"
     return f"{x:.{nd}g}" if abs(x) < 1 else f"{x:.{nd + 1}g}"
+
+
+def _tuned_and_stability(control: dict, c: dict) -> list:
+    """Prose of section 3 on the tuned feedforward (control.ff_tuned) and the stability
+    condition of the feedforward / adaptive loops."""
+    lines = []
+    t = control.get("ff_tuned")
+    if t:
+        info, un = t["tuning"], t["untuned_same_patients"]
+        fm, fmu = t["fraction_meeting"], un["fraction_meeting"]
+        verdict = ("beats" if fm > fmu else "does not beat" if fm < fmu else "ties with")
+        med, lo, hi = info["factor_median"], info["factor_p5"], info["factor_p95"]
+        fac = ", ".join(f"{k} x{med[k]:.3f} ({lo[k]:.3f}-{hi[k]:.3f})" for k in med)
+        lines += [f"Gradient-tuned per patient (`jb.tune_feedforward`, on {info['n_patients']} patients): log "
+                  "factors on M_d, C_d, K_d and on the feedforward's M^, C^, K^ per ring, "
+                  f"{info['iterations']} Adam steps (learning rate {info['learning_rate']:g}) on a loss computed "
+                  "on a rollout of the *identified* patient (least-squares torso, never the true one) with the "
+                  "sensor's 2 N force noise (seeds of its own): (settled error / 0.48 mm)^2 + (hold RMS error "
+                  "/ 0.48 mm)^2 + a hinge on rms(x_v - x) / move over 1 % (the pose the desired impedance "
+                  "prescribes against the pose reached) + a smooth hinge on the peak pad pressure over the "
+                  f"limit. Tuning loss median {_f(info['loss_initial_median'])} -> {_f(info['loss_final_median'])} "
+                  f"(lowered for {info['fraction_loss_lowered']:.1%} of the patients; the lowest iterate is kept), "
+                  f"{info['seconds']:.0f} s ({info['seconds_per_patient']:.2f} s per patient). Factors, median "
+                  f"(5-95 %): {fac}. On the TRUE patients with fresh noise the tuned controller meets both "
+                  f"criteria for {fm:.1%}, the untuned identified feedforward on the same patients for "
+                  f"{fmu:.1%}: the tuning {verdict} it (median final error {_f(t['final_error_mm_median'])} "
+                  f"against {_f(un['final_error_mm_median'])} mm, peak pressure max "
+                  f"{t['peak_pressure_kpa_max']:.1f} against {un['peak_pressure_kpa_max']:.1f} kPa). The "
+                  "reason is the one above: what is left of the position error is the force noise that the "
+                  "IDC feeds forward, which none of the tuned quantities reaches (the admittance filters the "
+                  "noise through 1 / (M_d s^2 + C_d s + K_d): an estimated std of "
+                  "sigma sqrt(dt / (2 C_d K_d)) ~ 0.03 mm, against the inner loop's ~0.2 mm), and on the identified model the untuned feedforward already has no steady-state "
+                  "error; a few steps on one noise realisation mostly fit that realisation.", ""]
+    imp = c.get("desired_impedance")
+    if imp:
+        md, cd, kd = (min(imp[k]) for k in ("mass_kg", "damping_ns_per_m", "stiffness_n_per_m"))
+        wmax = ((max(imp["stiffness_n_per_m"]) * np.e + c["patients"]["stiffness_mean"]
+                 + 4 * c["patients"]["stiffness_std"]) / (md / np.e)) ** 0.5
+        lines += ["Stability (feedforward and adaptive loops): F_ref depends on the estimate and the desired move "
+                  "only, never on the measured pose, so it is an exogenous input of the PIC loop; with the IDC "
+                  "tracking x_v the error obeys (M_d + M_T) e'' + (C_d + C_T) e' + (K_d + K_T) e = F_T(x_d) - "
+                  "F_ref, stable iff M_d + M_T, C_d + C_T, K_d + K_T > 0 and the period resolves the admittance "
+                  "(dt omega << 2, omega^2 = (K_d + K_T) / M_d); the adaptive version's RLS error obeys "
+                  "theta~_k = (I - L_k phi_k^T) theta~_{k-1} whatever the loop does, so there is no "
+                  "estimator-controller loop to destabilise (`jaxbrace._control`). Here M_d, C_d, K_d >= "
+                  f"{md:g} kg, {cd:g} N s/m, {kd:g} N/m and the sampled K_T, C_T, M_T are > 0 (truncated "
+                  f"normals), so the condition holds for every patient with a margin of K_d; the tuned "
+                  "impedances are the configured ones times exp(u), |u| <= 1, positive by construction, and "
+                  f"dt omega <= {c.get('dt_s', 1e-3) * wmax:.3f} even at the extreme factors (K_T up to mean + "
+                  "4 std). The condition is tested on the simulated loop "
+                  "(tests/test_patient_control.py::test_adaptive_stability_condition_is_k_d_plus_k_t_positive: "
+                  "K_d = -2000 N/m, K_d + K_T > 0, converges; K_d = -4000 N/m diverges).", ""]
+    return lines
 
 
 def report_text(summary: dict, figures) -> str:
@@ -188,11 +242,21 @@ def report_text(summary: dict, figures) -> str:
                   "than the equation error (it would win where the pose or rate, hence the derivatives, are "
                   "noisy)." + ("" if oe else " (The output-error run over the population did not finish "
                   "in this run: not in the table.)")
-                  + (f" It was run on the first {oe['n'] // 3} patients only (a full closed-loop rollout, "
-                     f"reverse-mode L-BFGS, {c['output_error_iterations']} iterations from the least-squares "
-                     "estimate, and a forward-mode Gauss-Newton Jacobian per patient: the costliest stage of the "
-                     "run by far); least squares on the same patients: median "
-                     f"{_f(oe.get('least_squares_same_patients_k_rel_err_median'))}." if oe else ""), ""]
+                  + (f" It ran on {oe['n'] // 3} patients: Levenberg-Marquardt in log coordinates (positive "
+                     f"parameters), {oe.get('iterations', c['output_error_iterations'])} forward-mode Jacobians of "
+                     "the calibration rollout (9 tangents) per patient from the least-squares estimate, the "
+                     "Fisher information from the last one; "
+                     + (f"{oe['seconds']:.0f} s for the population, {oe['seconds_per_patient']:.2f} s per patient "
+                        "on 2 shared CPU cores (reverse-mode L-BFGS took ~24 s per patient); "
+                        if "seconds" in oe else "")
+                     + "least squares on the same patients: median "
+                     f"{_f(oe.get('least_squares_same_patients_k_rel_err_median'))}, p95 "
+                     f"{_f(oe.get('least_squares_same_patients_k_rel_err_p95'))}. The designed move does not "
+                     "identify M (section 1): along M the output-error cost is a flat valley that the noise "
+                     "tilts, and its minimum often lies at M -> 0 (log coordinates keep it positive; in linear "
+                     "coordinates Gauss-Newton steps reach a negative torso mass and the rollout blows up). A "
+                     "flat M that is correlated with K is why its K^ errors exceed their Fisher standard errors "
+                     "(the p95 z column)." if oe else ""), ""]
     if control:
         lines += ["## 3. Control (2 N)", "",
                   "| controller | meets both | position ok | pressure ok | meets both (last sample) | final error "
@@ -231,7 +295,7 @@ def report_text(summary: dict, figures) -> str:
                   "large forces for some patients. The K^ MPE column is the impedance loop's RLS against K_d, as "
                   "in Table 5: once the position is right that estimator (F / e with e -> 0) no longer means the "
                   "interaction impedance, so the paper's impedance criterion is met by no controller that "
-                  "reaches the position.", ""]
+                  "reaches the position.", ""] + _tuned_and_stability(control, c)
     var = summary.get("variants", {})
     if var:
         names = ("ff_population", "ff_identified", "adaptive", "ff_true")
@@ -300,8 +364,11 @@ def report_text(summary: dict, figures) -> str:
               "- The calibration design optimises amplitude and duration of one cubic (the controller's "
               "reference family) on the planned motion; the chirp is compared on its Fisher information "
               "only (the controller's Reference is a cubic, so it was not run in closed loop).",
-              "- The output-error identification ran on a subset of the patients (cost), see section 2.",
-              "- Per-patient gradient tuning of K_d, C_d, M_d and the feedforward shape was not done.", ""]
+              "- The per-patient tuning runs a few Adam steps (cost: a reverse-mode 2,500-step rollout per step "
+              "and patient) on one noise realisation of the identified patient; the feedforward's shape is "
+              "tuned through its three coefficients per ring (no free-form F_ref(t)).",
+              "- The adaptive version's stability condition (section 3) is checked by a test of the simulated loop "
+              "(tests/test_patient_control.py, slow), not proven for the sampled, noisy loop.", ""]
     if "runtime_s" in summary:
         lines.append(f"Run time of the whole job: {summary['runtime_s']:.0f} s on 2 shared CPU cores.")
     return "\n".join(lines) + "\n"
