@@ -254,9 +254,10 @@ def report_text(summary: dict, figures) -> str:
                      f"{_f(oe.get('least_squares_same_patients_k_rel_err_p95'))}. The designed move does not "
                      "identify M (section 1): along M the output-error cost is a flat valley that the noise "
                      "tilts, and its minimum often lies at M -> 0 (log coordinates keep it positive; in linear "
-                     "coordinates Gauss-Newton steps reach a negative torso mass and the rollout blows up). A "
-                     "flat M that is correlated with K is why its K^ errors exceed their Fisher standard errors "
-                     "(the p95 z column)." if oe else ""), ""]
+                     "coordinates Gauss-Newton steps reach a negative torso mass and the rollout blows up). Its "
+                     "Fisher standard errors count the force noise only, not the model error of a noise-free "
+                     "prediction of a ring that the fed-forward noise moved, which is why its K^ errors exceed "
+                     "them (the p95 z column)." if oe else ""), ""]
     if control:
         lines += ["## 3. Control (2 N)", "",
                   "| controller | meets both | position ok | pressure ok | meets both (last sample) | final error "
