@@ -125,12 +125,26 @@ def _tuned_and_stability(control: dict, c: dict) -> list:
                   f"criteria for {fm:.1%}, the untuned identified feedforward on the same patients for "
                   f"{fmu:.1%}: the tuning {verdict} it (median final error {_f(t['final_error_mm_median'])} "
                   f"against {_f(un['final_error_mm_median'])} mm, peak pressure max "
-                  f"{t['peak_pressure_kpa_max']:.1f} against {un['peak_pressure_kpa_max']:.1f} kPa). The "
-                  "reason is the one above: what is left of the position error is the force noise that the "
-                  "IDC feeds forward, which none of the tuned quantities reaches (the admittance filters the "
-                  "noise through 1 / (M_d s^2 + C_d s + K_d): an estimated std of "
-                  "sigma sqrt(dt / (2 C_d K_d)) ~ 0.03 mm, against the inner loop's ~0.2 mm), and on the identified model the untuned feedforward already has no steady-state "
-                  "error; a few steps on one noise realisation mostly fit that realisation.", ""]
+                  f"{t['peak_pressure_kpa_max']:.1f} against {un['peak_pressure_kpa_max']:.1f} kPa)."]
+        imp = c.get("desired_impedance")
+        if imp and "ff_stiffness" in lo:
+            k = c["patients"]["stiffness_mean"]
+            kd = float(np.mean(imp["stiffness_n_per_m"]))
+            dk = max(abs(1 - lo["ff_stiffness"]), abs(hi["ff_stiffness"] - 1))
+            move_mm = c["position_tol_mm"] / 0.04
+            lines[-1] += (" What the tuning can reach is small against what limits the position: the loss on "
+                          "the identified model is dominated by the force-noise jitter that the IDC feeds forward "
+                          "(above), which no tuned quantity reaches (the admittance filters the noise through "
+                          "1 / (M_d s^2 + C_d s + K_d): an estimated std of sigma sqrt(dt / (2 C_d K_d)) ~ 0.03 "
+                          "mm against the inner loop's ~0.2 mm), and on the identified model the untuned "
+                          "feedforward has no steady-state error. What a few gradient steps on one noise "
+                          "realisation most likely fit is that realisation (not checked by a separate run): the feedforward's K^ factor moves by up to "
+                          f"{dk:.1%} (5-95 %), which shifts the rest point by dK^ x_d / (K_T + K_d) ~ "
+                          f"{dk * k * move_mm / (k + kd):.2f} mm, an offset that cancels part of the tuning "
+                          "rollout's noise-driven error and is a bias on the true patient with fresh noise. "
+                          "Tuning on the noise-free identified model instead should leave little to tune "
+                          "(the untuned loop settles at x_d there; not run).")
+        lines += [""]
     imp = c.get("desired_impedance")
     if imp:
         md, cd, kd = (min(imp[k]) for k in ("mass_kg", "damping_ns_per_m", "stiffness_n_per_m"))
