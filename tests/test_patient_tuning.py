@@ -29,6 +29,24 @@ def case():
     return p, sc, theta_hat, targets, hold_from, loss
 
 
+def test_tuned_controller_and_identified_model_apply_the_factors():
+    """The pure parts (no rollout): factors on the impedance and the feedforward; the model
+    torso is the identified one with M, C clipped at 0."""
+    params, _, _ = jb.load_setup()
+    theta_hat = jnp.array([[-0.1, 90.0, 2500.0], [0.6, 110.0, 2900.0], [0.5, 100.0, 2758.34]])
+    u = jnp.asarray(np.random.default_rng(2).normal(size=(3, 6))) * 0.1
+    c = jb.tuned_controller(params.controller, theta_hat, u)
+    np.testing.assert_allclose(c.desired_mass, params.controller.desired_mass * np.exp(u[:, 0]), rtol=1e-14)
+    np.testing.assert_allclose(c.desired_damping, params.controller.desired_damping * np.exp(u[:, 1]), rtol=1e-14)
+    np.testing.assert_allclose(c.feedforward, theta_hat * np.exp(u[:, 3:]), rtol=1e-14)
+    assert jb.tuned_controller(params.controller, theta_hat, jnp.zeros((3, 6))).feedforward is not None
+    model = jb.identified_model(params, theta_hat)
+    np.testing.assert_array_equal(model.torso.mass[:, 0], [0.0, 0.6, 0.5])
+    np.testing.assert_array_equal(model.torso.stiffness[:, 0], theta_hat[:, 2])
+    np.testing.assert_array_equal(model.torso.stiffness[:, 1:], params.torso.stiffness[:, 1:])
+
+
+@pytest.mark.slow  # ~45 s on 2 cores: the compile of the reverse-mode closed loop is ~20 s alone
 def test_tuning_gradient_matches_finite_differences_and_a_few_steps_lower_the_loss(case):
     """One compiled value_and_grad (the reverse-mode rollout is the cost): its directional
     derivative against central differences, then three Adam steps of the tuning (as in
@@ -62,7 +80,7 @@ def test_tuning_gradient_matches_finite_differences_and_a_few_steps_lower_the_lo
     assert max(peaks) < LIMIT_KPA, peaks
 
 
-@pytest.mark.slow  # its own compile of the scan of Adam steps
+@pytest.mark.slow  # its own compile of the scan of Adam steps (~30 s)
 def test_tune_feedforward_lowers_the_loss_under_the_pressure_limit(case):
     p, sc, theta_hat, targets, hold_from, loss = case
     res = jax.jit(lambda: jb.tune_feedforward(p, sc, theta_hat, targets, 50, hold_from, iters=4,
