@@ -37,8 +37,9 @@ class TuningTargets(NamedTuple):
 
     position_tol_m: jnp.ndarray  # () final position error criterion (m), e.g. 4 % of the move
     pressure_limit_kpa: jnp.ndarray  # () peak pad pressure limit (kPa)
-    impedance_tol: jnp.ndarray = jnp.asarray(0.01)  # () rms(x_v - x) / |move| criterion
-    pressure_weight: jnp.ndarray = jnp.asarray(100.0)  # weight of the pressure term
+    # defaults are Python floats: an array default would start the JAX backend at import
+    impedance_tol: jnp.ndarray | float = 0.01  # () rms(x_v - x) / |move| criterion
+    pressure_weight: jnp.ndarray | float = 100.0  # weight of the pressure term
 
 
 def tuned_controller(ctrl: ControllerParams, theta_hat, u) -> ControllerParams:
