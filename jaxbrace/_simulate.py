@@ -305,7 +305,11 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
 
     n, size = scenario.n_steps, _noise_block(scenario.n_steps)
     _, traj = jax.lax.scan(block, loop_init(params, scenario), jnp.arange(n).reshape(n // size, size))
-    return jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), traj)
+    traj = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), traj)
+    # a plain (n, ...) record to every consumer: otherwise XLA may fuse the (blocks, block)
+    # shape into a reduction over the steps and sum in an order that depends on the device
+    # layout (rows must be bit-identical on 1 or many devices)
+    return jax.lax.optimization_barrier(traj)
 
 
 NOISE_BLOCK_MAX = 100  # periods whose sensor draws are made in one call (memory: 0.5 kB each)

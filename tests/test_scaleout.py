@@ -91,14 +91,20 @@ def test_two_processes_on_loopback_equal_one_process(reference, tmp_path):
     _assert_same_rows(_table(tmp_path), reference)
 
 
+def _port_is_free(port: int) -> bool:
+    with socket.socket() as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
 def _slurm_step_env(task: int, ntasks: int) -> dict:
     """The variables `srun` sets for task `task` of a one-node step (what jax.distributed's
     SLURM cluster detection reads); the job id is chosen so that its coordinator port
     (job id mod 4096 + 61440) is free on loopback."""
-    while True:
-        port = _free_port()
-        if port >= 61440:
-            break
+    port = next(p for p in range(61440 + os.getpid() % 4000, 65536) if _port_is_free(p))
     env = _env(1)
     env.update(SLURM_JOB_ID=str(port - 61440 + 4096 * 7), SLURM_STEP_ID="0", SLURM_NTASKS=str(ntasks),
                SLURM_PROCID=str(task), SLURM_LOCALID=str(task), SLURM_STEP_NODELIST="localhost",
