@@ -42,6 +42,7 @@ def test_fwd_mode_gradient_equals_rev_mode(nominal_objective):
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-10)
 
 
+@pytest.mark.slow  # 28-44 s on 2 cores, three closed-loop compiles (the reverse mode one ~15 s)
 def test_rev_gradient_matches_finite_differences(setup, nominal_objective):
     cfg, base, spec = setup
     f, u0, sc = nominal_objective
@@ -59,6 +60,7 @@ def test_rev_gradient_matches_finite_differences(setup, nominal_objective):
     np.testing.assert_allclose(float(l_rev), float(ref), rtol=1e-12)
 
 
+@pytest.mark.slow  # 24 s on 2 cores (a batch compile); the default suite keeps a diverging run (test_closed_loop) and status counts (test_streaming)
 def test_batch_with_a_diverging_patient_keeps_statistics_finite(setup):
     cfg, base, _ = setup
     sc = C.scenario(cfg, "npic", n_steps=300)

@@ -23,6 +23,7 @@ def _initial(seed):
     return jb.State(jnp.asarray(rng.normal(size=18) * 1e-3), jnp.asarray(rng.normal(size=18) * 0.05))
 
 
+@pytest.mark.slow  # 22 s on 2 cores; the default suite keeps the MuJoCo C closed-loop comparison (test_twin_npic_closed_loop)
 def test_mjx_jit_rollout_matches_jax_1s(models):
     brace, torso = models
     s0, n = _initial(10), 1000
