@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from ._control import X_INDICES, Command
+from ._control import Command, x_of
 from ._eom import actuator_forces_from_terms
 from ._sensors import Signals
 from ._types import (
@@ -104,7 +104,7 @@ def default_safety(brace: Brace, reference=None, *, max_pressure_kpa=DEFAULT_MAX
 def safety_init(measurement0: Signals) -> SafetyState:
     """The monitor's state before period 0, from the first measurement (not stopped)."""
     return SafetyState(stopped=jnp.asarray(False), stop_time=jnp.asarray(jnp.inf),
-                       stop_pose=measurement0.q, last_force=measurement0.wrench[jnp.asarray(X_INDICES)],
+                       stop_pose=measurement0.q, last_force=x_of(measurement0.wrench),
                        stale_count=jnp.asarray(0.0), cause=jnp.asarray(0))
 
 
@@ -119,10 +119,9 @@ def safety_update(params: SafetyParams, state: SafetyState, measurement: Signals
 
     flags: int, the FLAG_* bits of this period (limits and faults seen, a stop, saturation).
     """
-    x = jnp.asarray(X_INDICES)
     q, qd, wrench = measurement
     finite = jnp.all(jnp.isfinite(q)) & jnp.all(jnp.isfinite(qd)) & jnp.all(jnp.isfinite(wrench))
-    fx = wrench[x]
+    fx = x_of(wrench)
     pressure = jnp.max(jnp.abs(fx)) / CONTACT_AREA_M2 / 1e3
     stroke = jnp.abs(command.terms.lengths - params.home_lengths)
     over_pressure = pressure > params.max_pressure_kpa
@@ -131,7 +130,7 @@ def safety_update(params: SafetyParams, state: SafetyState, measurement: Signals
     same = jnp.all(fx == state.last_force)
     stale_count = jnp.where(same, state.stale_count + 1.0, 0.0)
     frozen = stale_count >= params.stale_periods
-    tracking = jnp.max(jnp.abs(command.x_virtual - q[x])) > params.max_tracking_error
+    tracking = jnp.max(jnp.abs(command.x_virtual - x_of(q))) > params.max_tracking_error
     sensor_fault = ~finite | jump | frozen
     seen = (jnp.where(over_pressure, FLAG_PRESSURE_LIMIT, 0) | jnp.where(over_stroke, FLAG_STROKE_LIMIT, 0)
             | jnp.where(sensor_fault, FLAG_SENSOR_FAULT, 0) | jnp.where(tracking, FLAG_TRACKING_FAULT, 0))

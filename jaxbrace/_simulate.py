@@ -42,7 +42,6 @@ import numpy as np
 from ._control import (
     ACCELERATION_SOURCES,
     CONTROLLERS,
-    X_INDICES,
     Controller,
     ControllerModel,
     ControllerParams,
@@ -326,7 +325,7 @@ def simulate(params: SimParams, scenario: Scenario):
     jit-compiled (scenario static); differentiable and vmappable in params.
     """
     traj = simulate_trajectory(params, scenario)
-    disp_x = params.reference.displacement[jnp.asarray(X_INDICES)]
+    disp_x = x_of(params.reference.displacement)
     return traj, compute_metrics(traj, params.controller, disp_x)
 
 
@@ -381,7 +380,7 @@ def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: Sensor
         if guard is not None:
             flags = flags | guard.flags
         rows.append(Trajectory(
-            t=k * controller.dt, x=np.asarray(q)[list(X_INDICES)], x_desired=command.x_desired,
+            t=k * controller.dt, x=x_of(np.asarray(q)), x_desired=command.x_desired,
             x_virtual=command.x_virtual, force=command.force, theta_hat=command.theta_hat,
             tau_abs_max=tau_abs, stroke_abs_max=stroke, status=status, flags=flags, pressure_kpa=pressure,
             full=(np.asarray(q), np.asarray(truth.qd), np.asarray(truth.wrench), tau)))

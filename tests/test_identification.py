@@ -78,14 +78,18 @@ def test_eq40_wrench_is_the_torso_force_of_each_period(calibration):
     assert np.all(np.abs(e40.theta[:, 2] / _true(p.torso)[:, 2] - 1) > 0.01)
 
 
+def _short_output_error_loss(calibration, n_steps):
+    """The output-error loss on the first n_steps of the calibration record, with the
+    population torso as the known part, and a point 3 % off the true parameters."""
+    p, sc, rec = calibration
+    rec = jax.tree.map(lambda a: a[:n_steps] if jnp.ndim(a) else a, rec)
+    known, short = p._replace(torso=jb.load_torso()), sc._replace(n_steps=n_steps)
+    return (lambda th: jb.output_error_loss(th, rec, known, short)), jnp.asarray(_true(p.torso)) * 1.03
+
+
 @pytest.mark.slow  # ~14 s of compile (the jvp of the closed-loop rollout)
 def test_output_error_loss_derivative_matches_finite_differences(calibration):
-    p, sc, rec = calibration
-    sc = sc._replace(n_steps=40)
-    rec = jax.tree.map(lambda a: a[:40] if jnp.ndim(a) else a, rec)
-    theta = jnp.asarray(_true(p.torso)) * 1.03
-    known = p._replace(torso=jb.load_torso())
-    loss = lambda th: jb.output_error_loss(th, rec, known, sc)
+    loss, theta = _short_output_error_loss(calibration, 40)
     direction = jnp.asarray(np.random.default_rng(0).normal(size=(3, 3))) * jnp.array([0.05, 5.0, 50.0])
     _, jvp = jax.jvp(loss, (theta,), (direction,))
     h = 1e-4
@@ -95,12 +99,7 @@ def test_output_error_loss_derivative_matches_finite_differences(calibration):
 
 @pytest.mark.slow
 def test_output_error_gradient_matches_finite_differences_reverse_mode(calibration):
-    p, sc, rec = calibration
-    sc = sc._replace(n_steps=60)
-    rec = jax.tree.map(lambda a: a[:60] if jnp.ndim(a) else a, rec)
-    theta = jnp.asarray(_true(p.torso)) * 1.03
-    known = p._replace(torso=jb.load_torso())
-    loss = lambda th: jb.output_error_loss(th, rec, known, sc)
+    loss, theta = _short_output_error_loss(calibration, 60)
     g = jax.grad(loss)(theta)
     h = jnp.array([1e-5, 1e-3, 1e-2])
     for r in range(3):
