@@ -27,7 +27,7 @@ import tempfile
 import jax
 
 import jaxbrace as jb
-from jaxbrace.experiments.bench import _patients, hlo_index, scan_body_op_count
+from jaxbrace.experiments.bench import _patients, benchmark_case, hlo_index, scan_body_op_count
 
 # module -> functions it calls in the loop, each profiled under its own scope
 PARTS = {
@@ -79,10 +79,8 @@ def main(argv=None):
     n_patients = int(argv[0]) if argv else 0
     n_steps = int(argv[1]) if len(argv) > 1 else 200
     _install_scopes()
-    base = jb.load_params()
-    _, sets, _ = jb.load_controller()
-    params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
-    scenario = jb.load_scenario(controller="npic")._replace(n_steps=n_steps)
+    base, params, scenario = benchmark_case()
+    scenario = scenario._replace(n_steps=n_steps)
 
     def rollout(torso):
         return jb.simulate(params._replace(torso=torso), scenario)[1].position_mpe

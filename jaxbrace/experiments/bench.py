@@ -45,19 +45,52 @@ SIZES = dict(
     mujoco_closed_steps=(1_000, 200),
     mjx_steps=(500, 100),
     mjx_batch=(64, 16),
+    pairs=(7, 3),  # alternations of the single rollout with MuJoCo's open loop
 )
 MEMORY_CHECK = (16, 3_000)  # patients, steps of the reverse-mode memory target (full mode only)
-CHUNK_PER_DEVICE = 50  # patients per device per compiled call (larger batches ran slower here)
+# Patients per device per compiled call. 2026-12-17 (2 cores, 2 devices, 1,000 patients x 400
+# steps): 50 -> 8.6, 100 -> 7.3, 250 -> 8.8, 500 -> 10.9 us per patient-step.
+CHUNK_PER_DEVICE = 100
+
+
+def _wall(fn):
+    """Wall time (s) of one call of fn (which blocks on its result)."""
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
 
 
 def _median_time(fn, repeats=3):
     """Median wall time (s) of fn() over `repeats` calls (fn blocks on its result)."""
-    ts = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+    return float(np.median([_wall(fn) for _ in range(repeats)]))
+
+
+def _ratio_summary(ratios) -> dict:
+    """median, min and max of per-pair ratios (the target reads the median)."""
+    return dict(median=float(np.median(ratios)), min=float(np.min(ratios)), max=float(np.max(ratios)),
+                pairs=len(ratios))
+
+
+def _paired(ours, n_ours, theirs, n_theirs, pairs):
+    """ours() and theirs() run alternately `pairs` times: (us per step of each run, per-pair
+    ratio summary). Each ratio divides two runs made seconds apart under the same load, so
+    it holds still on a shared machine where the times themselves move by 2x."""
+    a, b = [], []
+    for _ in range(pairs):
+        a.append(1e6 * _wall(ours) / n_ours)
+        b.append(1e6 * _wall(theirs) / n_theirs)
+    return a, b, _ratio_summary(np.asarray(a) / np.asarray(b))
+
+
+def benchmark_case():
+    """(base SimParams, NPIC gain-set-1 SimParams, NPIC Scenario): the run every part of the
+    benchmark times, from the packaged configs (`benchmarks/profile_step.py` profiles it too)."""
+    import jaxbrace as jb
+
+    base = jb.load_params()
+    _, sets, _ = jb.load_controller()
+    params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
+    return base, params, jb.load_scenario(controller="npic")
 
 
 _CACHED_COMPILE = """
@@ -65,10 +98,9 @@ import sys, time
 import jaxbrace as jb
 jb.use_compile_cache(sys.argv[1])
 import jax
-base = jb.load_params()
-_, sets, _ = jb.load_controller()
-params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
-sc = jb.load_scenario(controller="npic")._replace(n_steps=int(sys.argv[2]))
+from jaxbrace.experiments.bench import benchmark_case
+_, params, sc = benchmark_case()
+sc = sc._replace(n_steps=int(sys.argv[2]))
 t = time.perf_counter()
 jax.jit(lambda p: jb.simulate(p, sc)[1].position_mpe).lower(params).compile()
 print(time.perf_counter() - t)
@@ -248,11 +280,33 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
                quick=bool(quick), xla_cpu_devices=n_devices, machine=_machine(), versions=_versions(),
                scenario="NPIC, gain set 1, semi-implicit Euler, dt = 1 ms, full model with limb masses")
 
-    base = jb.load_params()
-    _, sets, _ = jb.load_controller()
-    params = base._replace(controller=jb.with_npic_gains(base.controller, sets["set1"]))
-    sc0 = jb.load_scenario(controller="npic")
+    base, params, sc0 = benchmark_case()
     dt = sc0.dt
+
+    import mujoco
+
+    # MuJoCo C stepping the twin open loop, holding the home-pose static forces: the
+    # reference every ratio target divides by, so it is built first and run beside the
+    # single rollout and each batch (`_paired`), as well as on its own (peers, 4c).
+    brace_ml = twin.massless_limbs(base.brace)
+    tau_hold = np.asarray(jb.inverse_dynamics(brace_ml, base.torso, jnp.zeros(18), jnp.zeros(18),
+                                              jnp.zeros(18)))
+    nm = size["mujoco_steps"]
+
+    def mujoco_open_loop(integrator):
+        model = twin.build_model(brace_ml, base.torso, timestep=dt, integrator=integrator)
+        data = mujoco.MjData(model)
+
+        def loop():
+            mujoco.mj_resetData(model, data)
+            data.ctrl[:] = tau_hold
+            for _ in range(nm):
+                mujoco.mj_step(model, data)
+
+        loop()
+        return loop
+
+    mujoco_euler = mujoco_open_loop("Euler")
 
     # 1. one rollout ------------------------------------------------------------------
     n1 = size["single_steps"]
@@ -264,10 +318,15 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     single_us = 1e6 * run_s / n1
     res["single"] = dict(n_steps=n1, us_per_step=single_us, compile_s=compile_s,
                          scan_body_ops=scan_body_op_count(compiled.as_text()))
+    ours, theirs, ratio = _paired(lambda: jax.block_until_ready(compiled(params)), n1, mujoco_euler, nm,
+                                  size["pairs"])
+    res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
+                                                     ratio=ratio)
     cold, warm = _persistent_cache_compile_s(n1)
     res["single"]["persistent_cache_compile_s"] = dict(first_process=cold, second_process=warm)
     log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
-        f"{res['single']['scan_body_ops']['total']} XLA ops per step")
+        f"{res['single']['scan_body_ops']['total']} XLA ops per step; "
+        f"{ratio['median']:.2f}x MuJoCo's step (pairs: {ratio['min']:.2f}-{ratio['max']:.2f}x)")
 
     # 5a. flops of one period (controller + plant)
     carry0 = jb.loop_init(params, sc1)
@@ -299,11 +358,20 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             outs = [compiled(c) for c in chunks]
             return [np.asarray(o) for o in outs]
 
-        wall = _median_time(run_all, repeats=1 if n_pat * n_steps > 2e6 else 3)
+        # each batch run between two MuJoCo loops: its ratio divides by their mean
         done = len(chunks) * chunk
+        walls, ratios = [], []
+        before = 1e6 * _wall(mujoco_euler) / nm
+        for _ in range(1 if n_pat * n_steps > 2e6 else 3):
+            walls.append(_wall(run_all))
+            after = 1e6 * _wall(mujoco_euler) / nm
+            ratios.append(1e6 * walls[-1] / (done * n_steps) / (0.5 * (before + after)))
+            before = after
+        wall = float(np.median(walls))
         entry = dict(patients=done, n_steps=n_steps, chunk=chunk, compile_s=comp_s, wall_s=wall,
                      patient_steps_per_s=done * n_steps / wall,
                      us_per_patient_step=1e6 * wall / (done * n_steps),
+                     ratio_to_adjacent_mujoco_euler=_ratio_summary(ratios),
                      xla_bytes_per_call=_memory_bytes(compiled))
         res["batched"].append(entry)
         log(f"batched {done} x {n_steps}: {entry['patient_steps_per_s']:.0f} patient-steps/s, "
@@ -370,24 +438,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     else:
         peers["numba"] = dict(skipped="quick mode" if not nb else "numba not installed")
 
-    import mujoco
-
-    brace_ml = twin.massless_limbs(base.brace)
-    tau_hold = np.asarray(jb.inverse_dynamics(brace_ml, base.torso, jnp.zeros(18), jnp.zeros(18),
-                                              jnp.zeros(18)))
-    nm = size["mujoco_steps"]
-    for integrator in ("Euler", "RK4"):
-        model = twin.build_model(brace_ml, base.torso, timestep=dt, integrator=integrator)
-        data = mujoco.MjData(model)
-        data.ctrl[:] = tau_hold
-
-        def loop():
-            mujoco.mj_resetData(model, data)
-            data.ctrl[:] = tau_hold
-            for _ in range(nm):
-                mujoco.mj_step(model, data)
-
-        loop()
+    for integrator, loop in (("Euler", mujoco_euler), ("RK4", mujoco_open_loop("RK4"))):
         peers[f"mujoco C open loop ({integrator})"] = dict(
             n_steps=nm, us_per_step=1e6 * _median_time(loop) / nm)
     log(f"mujoco C open loop: {peers['mujoco C open loop (Euler)']['us_per_step']:.2f} us/step (Euler)")
@@ -454,21 +505,22 @@ def _targets(res):
     """Each target of issue 11 as (value, limit, met) from this run's numbers."""
     single = res["single"]["us_per_step"]
     peers = res["peers"]
-    mj = peers["mujoco C open loop (Euler)"]["us_per_step"]
     t = []
 
     def add(name, value, limit, sense, unit=""):
         met = None if value is None else (value <= limit if sense == "<=" else value >= limit)
         t.append(dict(target=name, value=value, limit=limit, sense=sense, met=met, unit=unit))
 
-    add("single step / MuJoCo C open-loop Euler step", single / mj, 3.0, "<=", "x")
+    # the ratio targets read the medians of per-pair ratios (`_paired`), not ratios of medians
+    add("single step / MuJoCo C open-loop Euler step",
+        res["single"]["paired_with_mujoco_euler"]["ratio"]["median"], 3.0, "<=", "x")
     add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
     nb = peers["numba"].get("us_per_step")
     add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
     b1000 = [b for b in res["batched"] if b["patients"] == 1000]
     if b1000:
         add("batched (1000, all cores) wall per patient-step / MuJoCo C Euler step",
-            b1000[0]["us_per_patient_step"] / mj, 0.5, "<=", "x")
+            b1000[0]["ratio_to_adjacent_mujoco_euler"]["median"], 0.5, "<=", "x")
         if b1000[0]["n_steps"] == 4000:
             add("Monte Carlo 1000 x 4000 wall", b1000[0]["wall_s"], 12.0, "<=", "s")
     g = res["gradients"]["modes"]
@@ -517,6 +569,14 @@ def _fmt(v, digits=3):
     return str(v)
 
 
+def _paired_sentence(p) -> str:
+    r = p["ratio"]
+    return (f"Run alternately with MuJoCo C's open-loop Euler loop ({r['pairs']} pairs): our step "
+            f"{min(p['us_per_step']):.3g}-{max(p['us_per_step']):.3g} us, MuJoCo's "
+            f"{min(p['mujoco_us_per_step']):.3g}-{max(p['mujoco_us_per_step']):.3g} us; per-pair ratio "
+            f"**{r['median']:.2f}x** (median; {r['min']:.2f}-{r['max']:.2f}x), the number the target reads. ")
+
+
 def _readme(res):
     s, lim, g = res["single"], res["limit"], res["gradients"]
     lines = [
@@ -529,7 +589,8 @@ def _readme(res):
         f"Machine: {res['machine']['cpu']}, {res['machine']['cores']} cores, "
         f"{res['xla_cpu_devices']} XLA CPU devices; load average at start "
         f"{res['machine']['load_avg_1min_at_start']:.2f} (other jobs on the machine slow every "
-        "number here; the ratios are measured side by side). Versions: "
+        "number here; the ratio targets are medians of ratios of runs made side by side, "
+        "ours alternating with MuJoCo's). Versions: "
         + ", ".join(f"{k} {v}" for k, v in res["versions"].items() if v) + ".",
         "",
         f"Scenario: {res['scenario']}.",
@@ -575,6 +636,7 @@ def _readme(res):
         "## One rollout",
         "",
         f"{s['n_steps']} steps: **{s['us_per_step']:.2f} us per step**, compile {s['compile_s']:.2f} s. "
+        + _paired_sentence(s["paired_with_mujoco_euler"])
         + (f"With the persistent compilation cache of the command line (`--compile-cache`, "
            f"`jb.use_compile_cache`), a fresh process compiles it in "
            f"{s['persistent_cache_compile_s']['first_process']:.2f} s and the next one loads it in "
@@ -593,13 +655,18 @@ def _readme(res):
         "",
         "## Batches of patients (all cores)",
         "",
-        "| patients | steps | patient-steps/s | us per patient-step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
-        "| --- | --- | --- | --- | --- | --- | --- |",
+        "Each timed batch run sits between two runs of MuJoCo's open loop; the ratio divides "
+        "its wall time per patient-step by their mean (median over the timed runs; range in brackets).",
+        "",
+        "| patients | steps | patient-steps/s | us per patient-step | x MuJoCo C Euler step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for b in res["batched"]:
         mib = None if b["xla_bytes_per_call"] is None else b["xla_bytes_per_call"] / 2**20
+        r = b["ratio_to_adjacent_mujoco_euler"]
         lines.append(f"| {b['patients']} | {b['n_steps']} | {b['patient_steps_per_s']:.0f} | "
-                     f"{b['us_per_patient_step']:.3g} | {b['wall_s']:.2f} | {b['compile_s']:.1f} | {_fmt(mib)} |")
+                     f"{b['us_per_patient_step']:.3g} | {r['median']:.3g} [{r['min']:.3g}-{r['max']:.3g}] | "
+                     f"{b['wall_s']:.2f} | {b['compile_s']:.1f} | {_fmt(mib)} |")
     lines += [
         "",
         f"## Gradients wrt the 9 NPIC gains ({g['n_steps']} steps; forward rollout {g['forward_s']:.3g} s)",
