@@ -2,8 +2,10 @@
 with every finished chunk on disk at once (resumable, layout-independent).
 
 A job of n rows (patients, sweep points) is cut into chunks of `chunk` rows; row i is
-made from its index alone (`make_batch(indices)`), so the result does not depend on the
-chunk in which it is computed, the device count or the number of processes. Each
+made from its index alone (`make_batch(indices)`), so what row i is does not depend on
+the chunk in which it is computed, the device count or the number of processes (its
+numbers agree to round-off across chunk sizes, ~1e-13 relative: XLA compiles each
+per-call batch size on its own; measured 2026-12-17, NPIC 1,000 steps). Each
 finished chunk is one `.npz` (numpy; one array per column, leading axis = rows of the
 chunk) written atomically (temp file, fsync, rename: `files.write_bytes_atomic`), and
 stamped with the job's fingerprint (config + seed + code). A killed job resumes from
