@@ -46,7 +46,7 @@ def test_paired_ratio_is_the_median_of_per_pair_ratios():
         return fn
 
     ours, theirs, ratio = bench._paired(make(0.02), 2, make(0.01), 1, pairs=3)
-    assert [c for c in calls] == [0.02, 0.01] * 3  # alternating
+    assert calls == [0.02, 0.01] * 3  # alternating
     assert len(ours) == len(theirs) == 3 and ratio["pairs"] == 3
     assert max(ours) > 2 * min(ours)  # the loaded pair shows in the times ...
     assert ratio["median"] == pytest.approx(1.0, rel=0.15)  # ... not in the ratio (0.02/2 / 0.01)
