@@ -82,6 +82,21 @@ def _paired(ours, n_ours, theirs, n_theirs, pairs):
     return a, b, _ratio_summary(np.asarray(a) / np.asarray(b))
 
 
+def _bracketed(ours, n_ours, theirs, n_theirs, repeats):
+    """ours() timed `repeats` times, each run between two runs of theirs(): (ours' wall
+    times in s, summary of ratios of ours' time per step to the mean of its two neighbours').
+    For runs too long to repeat in pairs (a batch of 1,000 patients), the two neighbours
+    average out a load that changes during the run."""
+    walls, ratios = [], []
+    before = _wall(theirs) / n_theirs
+    for _ in range(repeats):
+        walls.append(_wall(ours))
+        after = _wall(theirs) / n_theirs
+        ratios.append(walls[-1] / n_ours / (0.5 * (before + after)))
+        before = after
+    return walls, _ratio_summary(ratios)
+
+
 def benchmark_case():
     """(base SimParams, NPIC gain-set-1 SimParams, NPIC Scenario): the run every part of the
     benchmark times, from the packaged configs (`benchmarks/profile_step.py` profiles it too)."""
@@ -358,20 +373,14 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             outs = [compiled(c) for c in chunks]
             return [np.asarray(o) for o in outs]
 
-        # each batch run between two MuJoCo loops: its ratio divides by their mean
         done = len(chunks) * chunk
-        walls, ratios = [], []
-        before = 1e6 * _wall(mujoco_euler) / nm
-        for _ in range(1 if n_pat * n_steps > 2e6 else 3):
-            walls.append(_wall(run_all))
-            after = 1e6 * _wall(mujoco_euler) / nm
-            ratios.append(1e6 * walls[-1] / (done * n_steps) / (0.5 * (before + after)))
-            before = after
+        walls, ratio = _bracketed(run_all, done * n_steps, mujoco_euler, nm,
+                                  repeats=1 if n_pat * n_steps > 2e6 else 3)
         wall = float(np.median(walls))
         entry = dict(patients=done, n_steps=n_steps, chunk=chunk, compile_s=comp_s, wall_s=wall,
                      patient_steps_per_s=done * n_steps / wall,
                      us_per_patient_step=1e6 * wall / (done * n_steps),
-                     ratio_to_adjacent_mujoco_euler=_ratio_summary(ratios),
+                     ratio_to_adjacent_mujoco_euler=ratio,
                      xla_bytes_per_call=_memory_bytes(compiled))
         res["batched"].append(entry)
         log(f"batched {done} x {n_steps}: {entry['patient_steps_per_s']:.0f} patient-steps/s, "
