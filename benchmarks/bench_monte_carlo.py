@@ -1,6 +1,6 @@
 """Benchmark: N-patient Monte Carlo of the paper's scenario (NPIC, gain set 1).
 
-    python benchmarks/bench_monte_carlo.py [--patients 1000] [--chunk 50] [--devices N]
+    python benchmarks/bench_monte_carlo.py [--patients 1000] [--chunk 200] [--devices N]
         [--steps 4000] [--integrator semi_implicit_euler] [--one-device-reference 0]
 
 Splits the host into N XLA CPU devices (default: one per core; jb.use_cpu_devices) and
@@ -31,10 +31,12 @@ from tuning import params as P
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--patients", type=int, default=1000)
-    ap.add_argument("--chunk", type=int, default=None, help="default: tuning/config.toml (50)")
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="patients per call (default: tuning/config.toml's monte_carlo.device_batch x devices)")
     ap.add_argument("--devices", type=int, default=None, help="XLA CPU devices (default: cores)")
     ap.add_argument("--one-device-reference", type=int, default=0, metavar="P",
-                    help="also time P patients on one device, in a child process")
+                    help="also time P patients on one device, in a child process, with the same patients "
+                         "per device per call (P rounded up to a multiple of it: no padded rows)")
     ap.add_argument("--steps", type=int, default=None, help="default: configs/scenario.toml (4000)")
     ap.add_argument("--integrator", default="semi_implicit_euler")
     ap.add_argument("--out", default="results/tuning/benchmark.json")
@@ -46,7 +48,7 @@ def main():
     sc = jb.load_scenario(controller="npic")
     sc = sc._replace(integrator=args.integrator, n_steps=args.steps or sc.n_steps)
     ctrl = P.with_gain_set(base.controller, sets["set1"])
-    ev = O.BatchEvaluator(sc, cfg, chunk=args.chunk)
+    ev = O.BatchEvaluator(sc, cfg, chunk=args.chunk or monte_carlo.call_size(cfg))
     torsos = monte_carlo.sample_torsos(base.torso, args.patients, cfg)
     params = monte_carlo.patient_params(base, torsos, ctrl)
     t = time.perf_counter()
@@ -70,8 +72,10 @@ def main():
                jax_backend=jax.default_backend(), jax_version=jax.__version__)
     if args.one_device_reference:
         ref = Path(args.out).with_name("benchmark_one_device.json")
-        cmd = [sys.executable, __file__, "--devices", "1", "--patients", str(args.one_device_reference),
-               "--chunk", str(ev.chunk), "--steps", str(sc.n_steps),
+        per_device = ev.chunk // n_devices  # what each device computes per call here
+        ref_patients = -(-args.one_device_reference // per_device) * per_device
+        cmd = [sys.executable, __file__, "--devices", "1", "--patients", str(ref_patients),
+               "--chunk", str(per_device), "--steps", str(sc.n_steps),
                "--integrator", sc.integrator, "--out", str(ref)]
         subprocess.run(cmd, check=True)
         one = json.loads(ref.read_text())

@@ -18,6 +18,7 @@ import pytest
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[1]
 N, CHUNK, STEPS = 10, 3, 1000  # 4 chunks, the last of 1 row; 3 rows do not divide over 2 or 4 devices
+DEVICE_BATCH = "8"  # rows per device per call, not the config's 100: these chunks are tiny
 
 
 def _env(devices: int) -> dict:
@@ -28,7 +29,7 @@ def _env(devices: int) -> dict:
 
 def _mc_cmd(out, *flags, n=N, chunk=CHUNK, devices=1):
     return [sys.executable, "-m", "jaxbrace", "mc", "--out", str(out), "--patients", str(n), "--chunk",
-            str(chunk), "--steps", str(STEPS), "--devices", str(devices), *flags]
+            str(chunk), "--steps", str(STEPS), "--devices", str(devices), "--device-batch", DEVICE_BATCH, *flags]
 
 
 def _mc(out, *flags, devices=1, **kw):
@@ -236,7 +237,7 @@ def test_robust_objective_over_two_processes_equals_one_device(robust_one_device
 
 def test_a_sobol_sweep_streams_into_chunks_with_its_slice_figure(tmp_path):
     cmd = [sys.executable, "-m", "jaxbrace", "sweep", "--out", str(tmp_path), "--name", "s", "--devices", "2",
-           "--steps", "300", "--chunk", "4", "--design", "sobol", "--points", "6",
+           "--steps", "300", "--chunk", "4", "--device-batch", DEVICE_BATCH, "--design", "sobol", "--points", "6",
            "--param", "torso.stiffness[:,0]=1000:6000", "--param", "controller.k1=-0.5:0.5",
            "--slice", "torso.stiffness[:,0],controller.k1"]
     r = subprocess.run(cmd, cwd=ROOT, env=_env(2), capture_output=True, text=True, timeout=600)

@@ -27,6 +27,20 @@ def _store(tmp_path, fp="fp", n=11, chunk=3):
     return ChunkStore(tmp_path / "job", fp, n, chunk)
 
 
+def test_streamed_batching_defaults_to_the_config_and_says_what_padding_costs():
+    from tuning import config as C
+    from tuning.stream import _batching
+
+    cfg = C.load()
+    notes = []
+    assert _batching(cfg, 1000, None, None, notes.append) == (cfg["monte_carlo"]["chunk"],
+                                                                cfg["monte_carlo"]["device_batch"])
+    assert notes == []  # 200-row chunks, 2 x 100 rows per call: no padding
+    assert _batching(cfg, 40, None, None, notes.append) == (cfg["monte_carlo"]["chunk"], 100)
+    assert len(notes) == 1 and "40 row(s) in chunks of 200 cost 200 rollouts" in notes[0]
+    assert _batching(cfg, 40, 40, 20, notes.append) == (40, 20) and len(notes) == 1
+
+
 def test_uneven_chunks_over_two_devices_write_every_row_once(tmp_path):
     assert len(jax.devices()) == 2  # conftest: 3-row chunks padded to 2 x 2
     s = _store(tmp_path)

@@ -38,6 +38,8 @@ BAD = [
     ("missing required key", _drop("limits", "pressure_kpa"), "missing"),
     ("unknown optimizer", _set("tuner", "optimizer", "lbfgs"), "optimizer"),
     ("pareto weight outside [0, 1]", _set("pareto", "weights", [0.5, 2.0]), "weights"),
+    ("zero device batch", _set("monte_carlo", "device_batch", 0), "[monte_carlo].device_batch"),
+    ("fractional evaluate chunk", _set("evaluate", "chunk", 12.5), "[evaluate].chunk"),
 ]
 
 
@@ -60,6 +62,21 @@ def test_all_zero_loss_weights_are_rejected():
 def test_the_packaged_config_is_valid_and_complete():
     assert C.validate(copy.deepcopy(VALID), "x") == VALID
     assert VALID["sweep"]["n"] == 20 and VALID["tuner"]["optimizer"] == "adam"
+
+
+def test_monte_carlo_and_the_other_jobs_batch_by_their_own_sections():
+    """The Monte Carlo calls device_batch patients per device (wide: hundreds of patients);
+    every other job's evaluator calls [evaluate] chunk rows (small grids and single points)."""
+    import jax
+
+    from tuning import monte_carlo
+    from tuning import objective as O
+
+    cfg = C.with_overrides(VALID, monte_carlo=dict(device_batch=7), evaluate=dict(chunk=5))
+    n_dev = len(jax.devices())
+    assert monte_carlo.call_size(cfg) == 7 * n_dev
+    assert O.BatchEvaluator(jb.load_scenario(), cfg).chunk == -(-5 // n_dev) * n_dev
+    assert VALID["monte_carlo"]["chunk"] % VALID["monte_carlo"]["device_batch"] == 0
 
 
 def test_unreadable_toml_names_the_file(tmp_path):

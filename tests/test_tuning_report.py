@@ -55,7 +55,8 @@ def synthetic_summary():
                     ranges=dict(k1=[-1.0, 1.0], k2=[-1.0, 1.0], k3=[-1.0, 1.0]),
                     patients=dict(stiffness_mean=2758.34, stiffness_std=361.22, damping_cv=0.2, mass_cv=0.2,
                                   seed=0, heldout_seed=1),
-                    monte_carlo=dict(chunk=50), cma=dict(popsize=10), robust=dict(cvar_alpha=0.9)),
+                    monte_carlo=dict(device_batch=100, chunk=200), evaluate=dict(chunk=50), cma=dict(popsize=10),
+                    robust=dict(cvar_alpha=0.9)),
         tune=dict(
             scenario=dict(controller="npic", n_steps=3000, dt=0.001, integrator="semi_implicit_euler",
                           displacement=[-0.012, 0.0], move_duration=2.0),

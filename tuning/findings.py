@@ -331,7 +331,8 @@ def sweep(s, files) -> dict | None:
         diffs=diffs,
         alike=diffs["position_mpe_range"] < ALIKE_PCT_POINTS and diffs["final_error_range"] < ALIKE_PCT_POINTS,
         n_diverged=sum(d["n_diverged"] for d in sw.values()),
-        chunk=_get(s, "config", "monte_carlo", "chunk"))
+        # the sweep's evaluator: [evaluate] chunk (in summaries before 2026-12-17: [monte_carlo])
+        chunk=_get(s, "config", "evaluate", "chunk") or _get(s, "config", "monte_carlo", "chunk"))
 
 
 def monte_carlo(s, files) -> dict | None:

@@ -29,7 +29,8 @@ from .tuner import load_checkpoint, tune
 JOBS = ("tune", "mc", "robust", "sweep", "landscape", "pareto", "criteria", "report")
 # What --quick changes (a smoke run of every job in a few minutes; numbers not for reports).
 QUICK = dict(tuner=dict(max_iters=3), cma=dict(max_rollouts=16, popsize=8),
-             monte_carlo=dict(n_patients=40), robust=dict(n_train=4, n_heldout=8, max_iters=2),
+             monte_carlo=dict(n_patients=40, device_batch=20),
+             robust=dict(n_train=4, n_heldout=8, max_iters=2),
              pareto=dict(max_iters=2, weights=[0.5]), sweep=dict(n=4),
              landscape=dict(tied_n=5, pairs_n=3, kd_n=4))
 
@@ -233,7 +234,8 @@ def job_mc(ctx: Context, n=None):
     out, per = {}, {}
     for name, (kind, ctrl) in ctx.controllers(tuned=True).items():
         t = time.perf_counter()
-        (loss, terms, m), s = monte_carlo.run(ctx.evaluator(kind), ctx.base, torsos, ctrl, progress=True)
+        ev = ctx.evaluator(kind, monte_carlo.call_size(ctx.cfg))
+        (loss, terms, m), s = monte_carlo.run(ev, ctx.base, torsos, ctrl, progress=True)
         s["seconds_incl_compile"] = time.perf_counter() - t
         out[name], per[name] = s, dict(loss=loss, position_mpe=np.mean(m.position_mpe, -1),
                                        stiffness_mpe=np.mean(m.stiffness_mpe, -1),

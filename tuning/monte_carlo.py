@@ -4,9 +4,10 @@ Patients differ in their torso's x stiffness, damping and mass per ring (the oth
 DOFs keep the configured torso): stiffness ~ N(2758.34, 361.22) N/m (paper ref [13])
 and damping, mass ~ N(nominal, (cv * nominal)^2), each truncated to positive values,
 independent per ring, from a fixed seed. Rollouts run through a BatchEvaluator
-(vmapped, fixed chunk). Statistics are over the valid patients (not diverged, every
-metric and the loss finite); invalid patients are counted and listed, never averaged in,
-and every status flag (pressure limit, estimator unphysical, ...) is counted.
+(vmapped, `call_size` patients per call). Statistics are over the valid patients (not
+diverged, every metric and the loss finite); invalid patients are counted and listed,
+never averaged in, and every status flag (pressure limit, estimator unphysical, ...) is
+counted.
 """
 
 import jax
@@ -108,6 +109,13 @@ def summarise(loss, terms, metrics) -> dict:
     out["terms"] = {k: statistics(v, ok) for k, v in terms.items() if k != "diverged"}
     out["metrics"] = {k: statistics(getattr(metrics, k), ok) for k in STAT_METRICS}
     return out
+
+
+def call_size(cfg: dict) -> int:
+    """Patients per vmapped Monte Carlo call: [monte_carlo] device_batch per XLA device.
+    Wider than the other jobs' [evaluate] chunk: a Monte Carlo has hundreds of patients, and
+    wider calls cost less per patient-step (100 per device ~0.78x of 8, docs/launch.md)."""
+    return int(cfg["monte_carlo"]["device_batch"]) * len(jax.devices())
 
 
 def run(evaluator, base: jb.SimParams, torsos: jb.Torso, ctrl=None, progress: bool = False):

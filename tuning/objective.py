@@ -127,15 +127,17 @@ class BatchEvaluator:
     """Loss terms, total loss and Metrics of a batch of SimParams, in fixed-size chunks.
 
     One instance per (scenario, cfg); the vmapped rollout is compiled once, on the first
-    call, and reused for every later batch of any size. Each chunk is split across the
-    XLA devices (`jb.use_cpu_devices`: one per core), so the chunk is rounded up to a
-    multiple of the device count.
+    call, and reused for every later batch of any size (every call computes `chunk` rows,
+    the last padded). Each chunk is split across the XLA devices (`jb.use_cpu_devices`:
+    one per core), so the chunk is rounded up to a multiple of the device count.
+    chunk: rows per call (default: the config's [evaluate] chunk). A row's numbers depend
+    on the chunk in their last bits (XLA compiles each batch size on its own).
     """
 
     def __init__(self, scenario: jb.Scenario, cfg: dict, chunk: int | None = None):
         self.scenario = scenario
         self.cfg = cfg
-        chunk = int(chunk or cfg.get("monte_carlo", {}).get("chunk", 50))
+        chunk = int(chunk or cfg.get("evaluate", {}).get("chunk", 50))
         n_dev = len(jax.devices())
         self.chunk = -(-chunk // n_dev) * n_dev
         p_max = cfg["limits"]["pressure_kpa"]

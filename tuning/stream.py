@@ -70,6 +70,24 @@ def _evaluator(scenario, cfg, device_batch):
     return O.BatchEvaluator(scenario, cfg, int(device_batch) * len(jax.devices()))
 
 
+def _batching(cfg, n, chunk, device_batch, log) -> tuple[int, int]:
+    """(rows per chunk file, rows per device per call): the arguments, else the config's
+    [monte_carlo] chunk and device_batch. Every call computes device_batch x devices rows
+    (so a row's bits do not depend on the layout), a chunk's last call padded: says so
+    when the padding adds a quarter or more to the rollouts."""
+    chunk = int(chunk or cfg["monte_carlo"]["chunk"])
+    device_batch = int(device_batch or cfg["monte_carlo"]["device_batch"])
+    per_call = device_batch * len(jax.devices())
+    rows = [min(chunk, n - s) for s in range(0, n, chunk)]
+    computed = sum(-(-r // per_call) * per_call for r in rows)
+    if computed >= 1.25 * n:
+        log(f"note: every call computes {per_call} rows (--device-batch {device_batch} x "
+            f"{len(jax.devices())} device(s)), so {n} row(s) in chunks of {chunk} cost {computed} "
+            f"rollouts; a --chunk that is a multiple of {per_call}, or a smaller --device-batch, "
+            "wastes less")
+    return chunk, device_batch
+
+
 def _run(store, make_batch, ev, device_batch, resume, part, parts, log, what, index_columns=None):
     bar = Progress(store.n, what, "row") if jax.process_index() == 0 else None
     res = run_chunks(store, make_batch, lambda b: columns(*ev.evaluate_chunk(b)), device_batch=device_batch,
@@ -97,11 +115,12 @@ def _finish(store, res, extra: dict, log) -> dict | None:
 
 
 def run_mc(ctx, out: Path, controller="NPIC set 1", n=None, chunk=None, n_steps=None, move_s=None,
-           resume=False, part=0, parts=1, device_batch=8, log=print) -> dict | None:
-    """Monte Carlo over n patients for one controller, streamed into OUT/mc/<controller>/."""
+           resume=False, part=0, parts=1, device_batch=None, log=print) -> dict | None:
+    """Monte Carlo over n patients for one controller, streamed into OUT/mc/<controller>/.
+    chunk, device_batch: None for the config's [monte_carlo] values (`_batching`)."""
     kind, ctrl = _controller(ctx, controller)
     n = int(n or ctx.cfg["monte_carlo"]["n_patients"])
-    chunk = int(chunk or ctx.cfg["monte_carlo"]["chunk"])
+    chunk, device_batch = _batching(ctx.cfg, n, chunk, device_batch, log)
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
     base = _base(ctx, move_s)._replace(controller=ctrl)
     job = f"mc-stream|{controller}|{scenario}|{move_s}|device_batch={device_batch}"
@@ -245,9 +264,9 @@ def design_points(d: dict) -> np.ndarray:
 
 
 def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", chunk=None, n_steps=None,
-              resume=False, part=0, parts=1, device_batch=8, log=print) -> dict | None:
+              resume=False, part=0, parts=1, device_batch=None, log=print) -> dict | None:
     """A design over named leaves, streamed into OUT/sweep/<name>/ (columns design.*, loss,
-    terms.*, metrics.*)."""
+    terms.*, metrics.*). chunk, device_batch: None for the config's [monte_carlo] values."""
     kind, ctrl = _controller(ctx, d.get("controller") or controller)
     names = list(d["parameters"])
     setters = [_leaf_setter(k, "sweep") for k in names]
@@ -256,7 +275,7 @@ def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", ch
         s.check(base)  # a wrong path fails here, with its name
     pts = design_points(d)
     n = len(pts)
-    chunk = int(chunk or ctx.cfg["monte_carlo"]["chunk"])
+    chunk, device_batch = _batching(ctx.cfg, n, chunk, device_batch, log)
     scenario = ctx.scenario(kind)._replace(n_steps=int(n_steps or ctx.cfg["scenario"]["n_steps"]))
     job = f"sweep|{controller}|{scenario}|{sorted(d.items(), key=str)}|device_batch={device_batch}"
     store = ChunkStore(Path(out) / "sweep" / slug(name), _store_fingerprint(ctx, base, job, n, chunk), n,
@@ -289,7 +308,7 @@ def run_sweep(ctx, out: Path, d: dict, name="sweep", controller="NPIC set 1", ch
 
 # ---------------------------------------------------------------------------- command line
 
-QUICK = dict(patients=40, steps=500)
+QUICK = dict(patients=40, steps=500, device_batch=20)  # --quick: 40 rows, one or two calls
 
 
 def _part(args) -> tuple[int, int]:
@@ -321,12 +340,13 @@ def run_command(args, log=print) -> int:
     ctx = J.Context(cfg, tuning_out, summary, args.config)
     part, parts = _part(args)
     steps = args.steps or (QUICK["steps"] if args.quick else None)
+    device_batch = args.device_batch or (QUICK["device_batch"] if args.quick else None)
     if args.command == "mc":
         n = args.patients or (QUICK["patients"] if args.quick else None)
         run_mc(ctx, args.out, args.controller, n, args.chunk, steps, args.move_s, args.resume, part, parts,
-               args.device_batch, log)
+               device_batch, log)
     else:
         d = load_design(args.design_file, args.param, args.design, args.points, args.design_seed, args.slice)
         run_sweep(ctx, args.out, d, args.name, args.controller, args.chunk, steps, args.resume, part, parts,
-                  args.device_batch, log)
+                  device_batch, log)
     return 0

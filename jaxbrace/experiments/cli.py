@@ -119,8 +119,9 @@ def _streamed_flags(p, name):
     p.add_argument("--chunk", type=positive_int, default=None,
                    help="rows per chunk file (default: tuning.toml's monte_carlo.chunk)")
     p.add_argument("--steps", type=positive_int, default=None, help="horizon in steps (default: tuning.toml)")
-    p.add_argument("--device-batch", type=positive_int, default=8,
-                   help="rows per device per call (default 8; rows are bit-identical across layouts for one value)")
+    p.add_argument("--device-batch", type=positive_int, default=None,
+                   help="rows per device per call (default: tuning.toml's monte_carlo.device_batch; "
+                        "rows are bit-identical across layouts for one value)")
     p.add_argument("--resume", action="store_true", help="continue from the finished chunks")
     p.add_argument("--coordinator", type=coordinator, default=None,
                    help="HOST:PORT of process 0 (jax.distributed; or JAX_COORDINATOR_ADDRESS, or SLURM's)")

@@ -24,6 +24,10 @@ import jaxbrace as jb
 from .files import write_json
 
 STEPS, MOVE_S = 1000, 1.0
+# rows per device per call: the value the committed scaling.json was measured with (the
+# streamed jobs' default before it became tuning.toml's monte_carlo.device_batch, 100);
+# small, so that the scaling runs' small chunks are not mostly padding
+DEVICE_BATCH = 8
 FULL = dict(strong_patients=96, weak_per_device=32, chunk_per_device=8, big_patients=100_000, big_chunk=200)
 QUICK = dict(strong_patients=24, weak_per_device=8, chunk_per_device=4, big_patients=400, big_chunk=40)
 
@@ -42,12 +46,13 @@ def _wait(proc) -> tuple[int, float]:
 
 
 def measure(out: Path, patients: int, chunk: int, devices: int = 1, processes: int = 1,
-            steps: int = STEPS, log=print) -> dict:
+            steps: int = STEPS, device_batch: int = DEVICE_BATCH, log=print) -> dict:
     """One `jaxbrace mc` run (fresh folder): wall time, steady throughput, peak memory, load."""
     env = dict(os.environ, PYTHONPATH=str(Path(jb.__file__).resolve().parents[1]) + os.pathsep
                + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, "-m", "jaxbrace", "mc", "--out", str(out), "--patients", str(patients),
-           "--chunk", str(chunk), "--steps", str(steps), "--move-s", str(MOVE_S), "--devices", str(devices)]
+           "--chunk", str(chunk), "--steps", str(steps), "--move-s", str(MOVE_S), "--devices", str(devices),
+           "--device-batch", str(device_batch)]
     port = _free_port()
     dist = lambda i: ([] if processes == 1 else
                       ["--coordinator", f"127.0.0.1:{port}", "--num-processes", str(processes), "--process-id", str(i)])
