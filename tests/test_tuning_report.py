@@ -130,6 +130,15 @@ def test_report_renders_every_section_without_a_json_dump(tmp_path):
     assert "No evaluated gain set (50 points" in text
 
 
+def test_report_says_whether_compile_times_may_be_cache_loads():
+    s = synthetic_summary()
+    assert "compilation cache" not in _render(s)  # older summaries did not record it
+    s["tune"]["machine"]["compile_cache"] = True
+    assert "gradient compiles in 27 s in this run (the persistent compilation cache was on" in _render(s)
+    s["tune"]["machine"]["compile_cache"] = False
+    assert "27 s in this run (a fresh compile: no persistent compilation cache)" in _render(s)
+
+
 def test_robust_verdict_follows_the_held_out_numbers():
     s = synthetic_summary()
     assert "improves on the nominal gains only marginally" in _render(s)

@@ -397,6 +397,7 @@ def provenance(s, files) -> dict:
     rt = s.get("runtimes_s", {})
     return dict(runtimes={k: v for k, v in rt.items() if k not in ("all", "report")}, total=rt.get("all"),
                 grad_compile_s=_get(s, "tune", "gradient", "compile_s"),
+                compile_cache=_get(s, "tune", "machine", "compile_cache"),  # None: not recorded
                 grad_mode=_get(s, "config", "tuner", "grad_mode"),
                 n_tuned=sum(len(v) for v in (_get(s, "tune", "gradient", "gains") or {}).values()))
 

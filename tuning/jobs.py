@@ -225,7 +225,10 @@ def _machine() -> dict:
     import os
 
     import jax
-    return dict(backend=jax.default_backend(), xla_devices=len(jax.devices()), cpu_count=os.cpu_count())
+    # whether compiled programs may have been loaded from disk (`jb.use_compile_cache`):
+    # then the compile times are not those of a fresh compile
+    return dict(backend=jax.default_backend(), xla_devices=len(jax.devices()), cpu_count=os.cpu_count(),
+                compile_cache=bool(jax.config.jax_compilation_cache_dir))
 
 
 def job_mc(ctx: Context, n=None):

@@ -709,8 +709,11 @@ def _sec_caveats(f):
              "`jnp.linalg.cond` (SVD) in `forward_kinematics` and eigvals in `_stability.py` still call LAPACK; "
              "neither is used batched in a rollout.")
     if pv["grad_compile_s"] is not None:
+        cache = {True: " (the persistent compilation cache was on, so a program an earlier run compiled "
+                       "was loaded instead: `--compile-cache off` times a fresh compile)",
+                 False: " (a fresh compile: no persistent compilation cache)"}.get(pv.get("compile_cache"), "")
         L.append(f"- The {MODES.get(pv['grad_mode'], pv['grad_mode'])}-mode gradient compiles in "
-                 f"{_n(pv['grad_compile_s'], 0)} s in this run; "
+                 f"{_n(pv['grad_compile_s'], 0)} s in this run{cache}; "
                  f"forward mode (`jax.jacfwd`, {pv['n_tuned']} tangents) is the alternative (`[tuner] grad_mode`); "
                  "both agree with central differences (`tests/test_tuning_model.py`).")
     sw = f["sweep"]
