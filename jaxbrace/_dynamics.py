@@ -24,9 +24,10 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._kinematics import leg_geometry, ring_poses
-from ._linalg import mm, mv
+from ._linalg import mm, mv, small_product
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -225,7 +226,7 @@ class BraceTerms(NamedTuple):
     lengths: jax.Array  # (18,) leg lengths (m)
 
 
-def _cross(a, b):
+def _cross_unrolled(a, b):
     """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
     return jnp.stack(
         [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
@@ -233,6 +234,15 @@ def _cross(a, b):
          a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
         axis=-1,
     )
+
+
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+
+# a x b; in contraction_tangents(), derivatives as contractions with the Levi-Civita symbol.
+_cross = small_product(
+    _cross_unrolled, lambda a, b: jnp.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, a, b))
 
 
 def _leg_weights(brace: Brace, inv_length):

@@ -18,8 +18,12 @@ tangent or cotangent costs one more solve, with a or a^T), instead of differenti
 through the elimination.
 """
 
+import contextlib
+import contextvars
+
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 
 
 def _eliminate(a, b, pivoting: bool):
@@ -110,6 +114,86 @@ def solve_spd(a, b):
 UNROLL_MAX = 6  # contractions up to this length are written as multiply-adds
 
 
+def with_dot_tangent(unrolled, contraction):
+    """The bilinear product `unrolled(a, b)` with its derivative written by `contraction`.
+
+    `unrolled` is a product written as elementwise multiply-adds (it fuses with its
+    neighbours in the rollout's step); `contraction` is the same product as one einsum.
+    Evaluating, nothing changes. Differentiating, the tangent is
+    contraction(da, b) + contraction(a, db) (a bilinear map's derivative), whose transpose
+    is again one contraction per operand, where reverse mode through the multiply-adds
+    gets a slice, a pad and an add per term, which XLA keeps as separate kernels. Measured
+    on the 2000-step NPIC loss (remat, 2 cores): the backward step 608 -> 521 XLA
+    operations, 0.54-0.82x the time (per-pair medians of three interleaved runs), 0.75x
+    vmapped over 16 patients. Forward mode with many tangents prefers the multiply-adds
+    (batched contractions run as loops: 1.4x slower with 9 tangents; a multiply-and-reduce
+    tangent is no better there and slower under vmap), so the products take this form
+    only while `contraction_tangents()` is on.
+    """
+    product = jax.custom_jvp(unrolled)
+
+    def jvp(primals, tangents):
+        (a, b), (da, db) = primals, tangents
+        out = unrolled(a, b)
+        # An operand that is not differentiated (a constant, a parameter held fixed)
+        # comes as a symbolic zero: leave its term out rather than multiply zeros.
+        terms = []
+        if not isinstance(da, SymbolicZero):
+            terms.append(contraction(da, b))
+        if not isinstance(db, SymbolicZero):
+            terms.append(contraction(a, db))
+        if not terms:
+            return out, jnp.zeros_like(out)
+        return out, terms[0] if len(terms) == 1 else terms[0] + terms[1]
+
+    product.defjvp(jvp, symbolic_zeros=True)
+    return product
+
+
+def _mv_unrolled(a, x):
+    out = a[..., 0] * x[..., None, 0]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., j] * x[..., None, j]
+    return out
+
+
+def _mv_contraction(a, x):
+    return jnp.einsum("...ij,...j->...i", a, x)
+
+
+def _mm_unrolled(a, b):
+    out = a[..., :, 0, None] * b[..., None, 0, :]
+    for j in range(1, a.shape[-1]):
+        out = out + a[..., :, j, None] * b[..., None, j, :]
+    return out
+
+
+_CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=False)
+
+
+@contextlib.contextmanager
+def contraction_tangents():
+    """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
+    contraction derivatives (`with_dot_tangent`): for code that will be differentiated in
+    reverse mode. The choice is made when a function is traced; evaluating is unchanged,
+    bit for bit. `simulate_trajectory` traces its steps so when `Scenario.remat` is set."""
+    token = _CONTRACTION_TANGENTS.set(True)
+    try:
+        yield
+    finally:
+        _CONTRACTION_TANGENTS.reset(token)
+
+
+def small_product(unrolled, contraction):
+    """`unrolled(a, b)`; traced inside `contraction_tangents()`, the same product with
+    `contraction` derivatives (`with_dot_tangent`)."""
+    differentiable = with_dot_tangent(unrolled, contraction)
+
+    def product(a, b):
+        return (differentiable if _CONTRACTION_TANGENTS.get() else unrolled)(a, b)
+    return product
+
+
 def mv(a, x):
     """(..., n, k) @ (..., k) -> (..., n).
 
@@ -117,24 +201,22 @@ def mv(a, x):
     neighbours, where a dot would be one more operation to launch per step (CPU) and a
     batch of tiny matrix products under vmap.
     """
-    k = a.shape[-1]
-    if k > UNROLL_MAX:
-        return jnp.einsum("...ij,...j->...i", a, x)
-    out = a[..., 0] * x[..., None, 0]
-    for j in range(1, k):
-        out = out + a[..., j] * x[..., None, j]
-    return out
+    if a.shape[-1] > UNROLL_MAX:
+        return _mv_contraction(a, x)
+    return _mv_small(a, x)
+
+
+_mv_small = small_product(_mv_unrolled, _mv_contraction)
 
 
 def mm(a, b):
     """(..., n, k) @ (..., k, m) -> (..., n, m); for k <= UNROLL_MAX as k multiply-adds (see mv)."""
-    k = a.shape[-1]
-    if k > UNROLL_MAX:
+    if a.shape[-1] > UNROLL_MAX:
         return jnp.matmul(a, b)
-    out = a[..., :, 0, None] * b[..., None, 0, :]
-    for j in range(1, k):
-        out = out + a[..., :, j, None] * b[..., None, j, :]
-    return out
+    return _mm_small(a, b)
+
+
+_mm_small = small_product(_mm_unrolled, jnp.matmul)
 
 
 def gauss_jordan(a, b, pivoting: bool = True):

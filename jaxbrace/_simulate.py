@@ -52,6 +52,7 @@ from ._control import (
 )
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
+from ._linalg import contraction_tangents
 from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -102,7 +103,8 @@ class Scenario(NamedTuple):
     integrator: str = "semi_implicit_euler"
     acceleration_source: str = "model"
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
-    remat: bool = False  # jax.checkpoint each period: reverse-mode memory of one carry per step
+    remat: bool = False  # for reverse mode: jax.checkpoint each period (memory of one carry
+    # per step) and contraction derivatives of the small products (`contraction_tangents`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
 
 
@@ -309,8 +311,8 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
         new_rest = jnp.where(diverged, rest, _flat(new._replace(status=None)))
         return (new_rest, new.status), record
 
-    if scenario.remat:
-        step = jax.checkpoint(step)
+    if scenario.remat:  # for reverse mode: checkpointed, with compact transposes
+        step = jax.checkpoint(_traced_with_contraction_tangents(step))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
@@ -323,6 +325,15 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     # shape into a reduction over the steps and sum in an order that depends on the device
     # layout (rows must be bit-identical on 1 or many devices)
     return jax.lax.optimization_barrier(traj)
+
+
+def _traced_with_contraction_tangents(fn):
+    """fn, traced inside `contraction_tangents()` (its small products' derivatives are
+    contractions, whose reverse mode is fewer XLA operations); its values are unchanged."""
+    def traced(*args):
+        with contraction_tangents():
+            return fn(*args)
+    return traced
 
 
 def _flat(tree):

@@ -88,3 +88,32 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     a = np.array([[[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]]] * 2)
     b = np.ones((2, 3, 2))
     np.testing.assert_allclose(gauss_jordan(a, b), np.linalg.solve(a, b), rtol=1e-12)
+
+
+def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):
+    """Inside contraction_tangents() the small products (mv, mm, the dynamics' cross
+    product) are differentiated through contractions: same values bit for bit, the same
+    derivatives to round-off in reverse and forward mode, with either operand held fixed."""
+    from jaxbrace._dynamics import _cross
+    from jaxbrace._linalg import contraction_tangents, mm, mv
+
+    cases = [(mv, rng.normal(size=(4, 6, 6)), rng.normal(size=(4, 6))),
+             (mm, rng.normal(size=(2, 3, 3)), rng.normal(size=(2, 3, 5))),
+             (_cross, rng.normal(size=(3, 1, 3)), rng.normal(size=(3, 6, 3)))]  # broadcasting
+    for product, a, b in cases:
+        def loss(a_, b_):
+            return jnp.sum(jnp.sin(product(a_, b_)) * jnp.cos(a_).sum())
+
+        plain_value = product(a, b)
+        plain_grad = jax.grad(loss, argnums=(0, 1))(a, b)
+        plain_fwd = jax.jacfwd(loss)(a, b)
+        with contraction_tangents():
+            value = product(a, b)
+            grads = jax.grad(loss, argnums=(0, 1))(a, b)
+            fwd = jax.jacfwd(loss)(a, b)
+            grad_b_only = jax.grad(lambda b_: loss(a, b_))(b)  # a is a constant: a symbolic zero
+        assert np.array_equal(value, plain_value), product
+        for g, h in [(grads[0], plain_grad[0]), (grads[1], plain_grad[1]), (fwd, plain_fwd),
+                     (grad_b_only, plain_grad[1])]:
+            np.testing.assert_allclose(g, h, rtol=1e-13, atol=1e-13)
+    assert np.allclose(_cross(cases[2][1], cases[2][2]), np.cross(cases[2][1], cases[2][2]), rtol=0, atol=1e-15)
