@@ -162,12 +162,15 @@ def job_tune(ctx: Context, resume=False):
     fp = fingerprint(cfg, ctx.base, "tune")
     if resume and ck.exists():  # refuse a foreign checkpoint before minutes of compiling
         load_checkpoint(str(ck), fp)
-    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg)
-    vg = O.value_and_grad(f, tc.get("grad_mode", "rev"))
+    mode = tc.get("grad_mode", "rev")
+    # remat prepares a rollout for reverse mode (checkpoints, contraction derivatives);
+    # forward mode stores nothing and runs faster on the plain multiply-adds
+    f = O.make_objective(base, ctx.scenario("npic"), spec, cfg, remat=mode == "rev")
+    vg = O.value_and_grad(f, mode)
     t = time.perf_counter()
     (l0, _), _ = vg(u0)
     compile_grad = time.perf_counter() - t
-    log(f"gradient ({tc.get('grad_mode', 'rev')}) compiled in {compile_grad:.1f} s; start loss {float(l0):.4f}")
+    log(f"gradient ({mode}) compiled in {compile_grad:.1f} s; start loss {float(l0):.4f}")
     ck.parent.mkdir(exist_ok=True)
     if ck.exists() and not resume:
         ck.unlink()
