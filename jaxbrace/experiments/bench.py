@@ -46,6 +46,7 @@ SIZES = dict(
     mjx_steps=(500, 100),
     mjx_batch=(64, 16),
     pairs=(7, 3),  # alternations of the single rollout with MuJoCo's open loop
+    grad_pairs=(5, 3),  # alternations of each gradient with the forward rollout
 )
 MEMORY_CHECK = (16, 3_000)  # patients, steps of the reverse-mode memory target (full mode only)
 # Patients per device per compiled call. 2026-12-17 (2 cores, 2 devices, 1,000 patients x 400
@@ -414,11 +415,14 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     for name, fn in modes.items():
         c, comp_s = _compile(fn, gains0)
         g = np.asarray(c(gains0))
-        t = _median_time(lambda: jax.block_until_ready(c(gains0)))
+        # alternating with the forward rollout: the multiple is a median of per-pair ratios
+        grad_us, _, ratio = _paired(lambda: jax.block_until_ready(c(gains0)), 1,
+                                    lambda: jax.block_until_ready(fwd_c(gains0)), 1, size["grad_pairs"])
         res["gradients"]["modes"][name] = dict(
-            s=t, multiple_of_forward=t / fwd_s, compile_s=comp_s, xla_bytes=_memory_bytes(c),
-            finite=bool(np.all(np.isfinite(g))))
-        log(f"gradient {name}: {t / fwd_s:.2f} x forward, compile {comp_s:.1f} s")
+            s=float(np.median(grad_us)) * 1e-6, multiple_of_forward=ratio["median"],
+            paired_with_forward=ratio, compile_s=comp_s, xla_bytes=_memory_bytes(c),
+            finite=bool(np.all(np.isfinite(g))), longest_loop_body_ops=scan_body_op_count(c.as_text()))
+        log(f"gradient {name}: {ratio['median']:.2f} x forward, compile {comp_s:.1f} s")
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
@@ -578,6 +582,17 @@ def _fmt(v, digits=3):
     return str(v)
 
 
+def _backward_ops_sentence(res) -> str:
+    """The checkpointed gradient's backward step in XLA operations, beside the forward step's."""
+    mode = res["gradients"]["modes"].get("reverse, checkpointed", {})
+    ops = mode.get("longest_loop_body_ops")  # absent in a bench.json of before 2026-12-17
+    if ops is None:
+        return "several times the forward step's XLA operations"
+    return (f"{ops['total']:.0f} XLA operations per step ({ops['total'] / res['single']['scan_body_ops']['total']:.1f}x "
+            "the forward step's; the small products' derivatives are contractions there, "
+            "`jaxbrace._linalg.contraction_tangents`)")
+
+
 def _paired_sentence(p) -> str:
     r = p["ratio"]
     return (f"Run alternately with MuJoCo C's open-loop Euler loop ({r['pairs']} pairs): our step "
@@ -638,8 +653,8 @@ def _readme(res):
         "of a batched step, the two block eliminations about 25 %; "
         "`python benchmarks/batch_minor_probe.py` times the hottest kernel written with the "
         "batch as the last axis). Reverse mode adds a backward step: checkpointed, the "
-        "recomputed forward step and its transpose, about four times the forward step's XLA "
-        "operations. Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
+        f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
+        "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose); the command line's persistent "
         "compilation cache removes them from every run after the first (see below).",
     ]
@@ -683,12 +698,17 @@ def _readme(res):
         "",
         f"## Gradients wrt the 9 NPIC gains ({g['n_steps']} steps; forward rollout {g['forward_s']:.3g} s)",
         "",
+        "Each gradient runs alternately with the forward rollout; x forward is the median of the",
+        "per-pair ratios (range in brackets).",
+        "",
         "| mode | time (s) | x forward | compile (s) | XLA buffers (MiB) |",
         "| --- | --- | --- | --- | --- |",
     ]
     for name, m in g["modes"].items():
         mib = None if m["xla_bytes"] is None else m["xla_bytes"] / 2**20
-        lines.append(f"| {name} | {m['s']:.3g} | {m['multiple_of_forward']:.2f} | {m['compile_s']:.1f} | {_fmt(mib)} |")
+        r = m.get("paired_with_forward")  # absent in a bench.json of before 2026-12-17
+        spread = f" [{r['min']:.2f}-{r['max']:.2f}]" if r else ""
+        lines.append(f"| {name} | {m['s']:.3g} | {m['multiple_of_forward']:.2f}{spread} | {m['compile_s']:.1f} | {_fmt(mib)} |")
     if "memory" in g:
         mm = g["memory"]
         lines += ["", f"Checkpointed reverse mode over {mm['patients']} patients x {mm['n_steps']} steps: "
