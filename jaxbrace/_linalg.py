@@ -176,7 +176,8 @@ def contraction_tangents():
     """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
     contraction derivatives (`with_dot_tangent`): for code that will be differentiated in
     reverse mode. The choice is made when a function is traced; evaluating is unchanged,
-    bit for bit. `simulate_trajectory` traces its steps so when `Scenario.remat` is set."""
+    bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
+    wraps its step when `Scenario.remat` is set."""
     token = _CONTRACTION_TANGENTS.set(True)
     try:
         yield

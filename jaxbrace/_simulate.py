@@ -311,8 +311,8 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
         new_rest = jnp.where(diverged, rest, _flat(new._replace(status=None)))
         return (new_rest, new.status), record
 
-    if scenario.remat:  # for reverse mode: checkpointed, with compact transposes
-        step = jax.checkpoint(_traced_with_contraction_tangents(step))
+    if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes
+        step = jax.checkpoint(contraction_tangents()(step))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
@@ -325,15 +325,6 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     # shape into a reduction over the steps and sum in an order that depends on the device
     # layout (rows must be bit-identical on 1 or many devices)
     return jax.lax.optimization_barrier(traj)
-
-
-def _traced_with_contraction_tangents(fn):
-    """fn, traced inside `contraction_tangents()` (its small products' derivatives are
-    contractions, whose reverse mode is fewer XLA operations); its values are unchanged."""
-    def traced(*args):
-        with contraction_tangents():
-            return fn(*args)
-    return traced
 
 
 def _flat(tree):
