@@ -15,7 +15,9 @@ The elimination is unrolled over the n columns (n is static and small: 3, 6 or 1
 works on the shrinking trailing block (~n^3/3 flops). Derivatives go through
 `lax.custom_linear_solve`, as jnp.linalg.solve's do (implicit differentiation: a
 tangent or cotangent costs one more solve, with a or a^T), instead of differentiating
-through the elimination.
+through the elimination; for reverse mode (`contraction_tangents`), the brace's two
+structured solves instead keep the inverses of their 6 x 6 pivot blocks from the same
+elimination, so that a cotangent costs matrix-vector products.
 """
 
 import contextlib
@@ -23,6 +25,7 @@ import contextvars
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 from jax.custom_derivatives import SymbolicZero
 
 
@@ -174,8 +177,9 @@ _CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=F
 @contextlib.contextmanager
 def contraction_tangents():
     """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
-    contraction derivatives (`with_dot_tangent`): for code that will be differentiated in
-    reverse mode. The choice is made when a function is traced; evaluating is unchanged,
+    contraction derivatives (`with_dot_tangent`), and the brace's two structured solves
+    with derivatives by their own factors (`_factor_tangent_solve`): for code that will be
+    differentiated in reverse mode. The choice is made when a function is traced; evaluating is unchanged,
     bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
     wraps its step when `Scenario.remat` is set."""
     token = _CONTRACTION_TANGENTS.set(True)
@@ -257,18 +261,35 @@ def _blocks(a, n_blocks: int):
     return a.reshape(n_blocks, size, n_blocks, size).swapaxes(1, 2)
 
 
-def _jt_back_substitution(jac, f):
+def _jt_back_substitution(jac, f, factors: bool = False):
+    """tau with jac^T tau = f (see `solve_block_lower_bidiagonal_transpose`); with
+    `factors`, (tau, (J_kk^-T, z)) for `_jt_apply_factors`: the same elimination carries
+    the identity as six more right-hand sides (its other columns are unchanged, bit for bit)."""
     blocks = _blocks(jac, 3)  # [leg block, q block]
     diag_t = jnp.swapaxes(blocks[jnp.arange(3), jnp.arange(3)], -1, -2)  # (3, 6, 6) J_kk^T
     sub_t = jnp.swapaxes(blocks[jnp.arange(1, 3), jnp.arange(2)], -1, -2)  # (2, 6, 6) J_{k+1,k}^T
     coupling = jnp.concatenate([sub_t, jnp.zeros_like(sub_t[:1])])  # (3, 6, 6)
-    rhs = jnp.concatenate([f.reshape(3, 6, 1), coupling], axis=-1)  # (3, 6, 7)
-    x = gauss_jordan(diag_t, rhs, pivoting=True)
-    y, z = x[..., 0], x[..., 1:]  # tau_k = y_k - z_k tau_{k+1}
+    columns = [f.reshape(3, 6, 1), coupling]
+    if factors:
+        columns.append(jnp.broadcast_to(jnp.eye(6, dtype=diag_t.dtype), diag_t.shape))
+    x = gauss_jordan(diag_t, jnp.concatenate(columns, axis=-1), pivoting=True)  # (3, 6, 7 [+ 6])
+    y, z = x[..., 0], x[..., 1:7]  # tau_k = y_k - z_k tau_{k+1}
+    tau = _upper_sweep(y, z, mv)
+    return (tau, (x[..., 7:], z)) if factors else tau
+
+
+def _upper_sweep(y, z, product):
+    """tau (18,) from tau_3 = y_3, tau_k = y_k - z_k tau_{k+1} (y (3, 6), z (3, 6, 6))."""
     tau3 = y[2]
-    tau2 = y[1] - mv(z[1], tau3)
-    tau1 = y[0] - mv(z[0], tau2)
+    tau2 = y[1] - product(z[1], tau3)
+    tau1 = y[0] - product(z[0], tau2)
     return jnp.concatenate([tau1, tau2, tau3])
+
+
+def _jt_apply_factors(factors, r):
+    """J^-T r (18,) from `_jt_back_substitution`'s factors: matrix-vector products only."""
+    inverse_t, z = factors
+    return _upper_sweep(_mv_contraction(inverse_t, r.reshape(3, 6)), z, _mv_contraction)
 
 
 def _j_forward_substitution(jac, g):
@@ -303,6 +324,8 @@ def solve_block_lower_bidiagonal_transpose(jac, f):
     elimination run forwards.
     """
     jac, f = jnp.asarray(jac), jnp.asarray(f)
+    if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
+        return _jt_solve_factor_tangent(jac, f)
     fixed = jax.lax.stop_gradient(jac)
     return jax.lax.custom_linear_solve(
         lambda x: mv(jac.T, x), f,
@@ -310,20 +333,80 @@ def solve_block_lower_bidiagonal_transpose(jac, f):
         transpose_solve=lambda _, v: _j_forward_substitution(fixed, v))
 
 
-def _tridiagonal_elimination(a, b):
+def _tridiagonal_elimination(a, b, factors: bool = False):
+    """x with a x = b (see `solve_block_tridiagonal_spd`); with `factors`, (x, factors) for
+    `_tridiagonal_apply_factors`: the eliminations carry the identity as more right-hand
+    sides (their other columns are unchanged, bit for bit)."""
     blocks = _blocks(a, 3)
     bb = b.reshape(3, 6)
     outer = jnp.stack([blocks[0, 0], blocks[2, 2]])  # (2, 6, 6)
     couple = jnp.stack([blocks[0, 1], blocks[2, 1]])  # (2, 6, 6) a_12, a_32
-    rhs = jnp.concatenate([couple, jnp.stack([bb[0], bb[2]])[..., None]], axis=-1)
-    x = gauss_jordan(outer, rhs, pivoting=False)
-    xc, y = x[..., :6], x[..., 6]  # a_kk^-1 a_k2, a_kk^-1 b_k
+    eye = jnp.eye(6, dtype=outer.dtype)
+    columns = [couple, jnp.stack([bb[0], bb[2]])[..., None]]
+    if factors:
+        columns.append(jnp.broadcast_to(eye, outer.shape))
+    reduced = gauss_jordan(outer, jnp.concatenate(columns, axis=-1), pivoting=False)
+    xc, y = reduced[..., :6], reduced[..., 6]  # a_kk^-1 a_k2, a_kk^-1 b_k
     back = jnp.stack([blocks[1, 0], blocks[1, 2]])  # a_21, a_23
     schur = blocks[1, 1] - jnp.sum(mm(back, xc), axis=0)
     r = bb[1] - jnp.sum(mv(back, y), axis=0)
-    x2 = gauss_jordan(schur, r[:, None], pivoting=False)[:, 0]
+    middle = gauss_jordan(schur, jnp.concatenate([r[:, None]] + ([eye] if factors else []), axis=-1),
+                          pivoting=False)
+    x2 = middle[:, 0]
     x13 = y - mv(xc, x2)
+    x = jnp.concatenate([x13[0], x2, x13[1]])
+    return (x, (reduced[..., 7:], xc, back, middle[:, 1:])) if factors else x
+
+
+def _tridiagonal_apply_factors(factors, r):
+    """a^-1 r (18,) from `_tridiagonal_elimination`'s factors (a_kk^-1 for the outer rings,
+    a_kk^-1 a_k2, [a_21, a_23], S^-1): the same block elimination by matrix-vector products."""
+    outer_inverse, xc, back, schur_inverse = factors
+    rr = r.reshape(3, 6)
+    y = _mv_contraction(outer_inverse, jnp.stack([rr[0], rr[2]]))
+    x2 = _mv_contraction(schur_inverse, rr[1] - jnp.sum(_mv_contraction(back, y), axis=0))
+    x13 = y - _mv_contraction(xc, x2)
     return jnp.concatenate([x13[0], x2, x13[1]])
+
+
+SOLVE_FACTORS = "linear_solve_factors"  # checkpoint name of a factor-tangent solve's (x, factors)
+
+
+def _factor_tangent_solve(solve_with_factors, apply_factors, tangent_matvec):
+    """x = solve(a, b) whose derivative reuses the elimination's own factors:
+    x' = a^-1 (b' - a' x), applied by `apply_factors` (matrix-vector products), so that
+    reverse mode transposes a few products instead of running a transposed elimination.
+    The jvp rule names (x, factors) `SOLVE_FACTORS`, so that a checkpoint policy can keep
+    them and the backward step needs no elimination at all: on the 2000-step NPIC loss
+    (remat, 2 cores) the backward step 521 -> 424 XLA operations, the forward one 156 ->
+    167 (the saved values), the gradient 0.91x the time (min of 9 interleaved runs), its
+    memory 0.107 -> 0.293 GiB for 16 patients x 3000 steps.
+
+    Args:
+      solve_with_factors: (a, b) -> (x, factors); x bit for bit the plain solve's.
+      apply_factors: (factors, r) -> a^-1 r, linear in r.
+      tangent_matvec: (a', x) -> a' x, for the system's own a (a = J^T for the legs).
+    """
+    @jax.custom_jvp
+    def solve(a, b):
+        return solve_with_factors(a, b)[0]
+
+    @solve.defjvp
+    def _(primals, tangents):
+        (a, b), (da, db) = primals, tangents
+        x, factors = checkpoint_name(solve_with_factors(a, b), SOLVE_FACTORS)
+        return x, apply_factors(factors, db - tangent_matvec(da, x))
+
+    return solve
+
+
+_jt_solve_factor_tangent = _factor_tangent_solve(
+    lambda jac, f: _jt_back_substitution(jac, f, factors=True), _jt_apply_factors,
+    lambda djac, tau: jnp.einsum("ji,j->i", djac, tau))  # (d J)^T tau
+
+_tridiagonal_solve_factor_tangent = _factor_tangent_solve(
+    lambda a, b: _tridiagonal_elimination(a, b, factors=True), _tridiagonal_apply_factors,
+    lambda da, x: jnp.einsum("ij,j->i", da, x))
 
 
 def solve_block_tridiagonal_spd(a, b):
@@ -337,6 +420,8 @@ def solve_block_tridiagonal_spd(a, b):
     Derivatives by implicit differentiation (`lax.custom_linear_solve`, symmetric).
     """
     a, b = jnp.asarray(a), jnp.asarray(b)
+    if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
+        return _tridiagonal_solve_factor_tangent(a, b)
     fixed = jax.lax.stop_gradient(a)
     return jax.lax.custom_linear_solve(
         lambda x: mv(a, x), b, solve=lambda _, v: _tridiagonal_elimination(fixed, v), symmetric=True)

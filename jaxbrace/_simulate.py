@@ -52,7 +52,7 @@ from ._control import (
 )
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
-from ._linalg import contraction_tangents
+from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -103,8 +103,9 @@ class Scenario(NamedTuple):
     integrator: str = "semi_implicit_euler"
     acceleration_source: str = "model"
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
-    remat: bool = False  # for reverse mode: jax.checkpoint each period (memory of one carry
-    # per step) and contraction derivatives of the small products (`contraction_tangents`)
+    remat: bool = False  # for reverse mode: jax.checkpoint each period, keeping the carry
+    # and the two linear solves' results and factors per step (~4 kB), with contraction
+    # derivatives of the small products and the solves (`contraction_tangents`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
 
 
@@ -311,8 +312,10 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
         new_rest = jnp.where(diverged, rest, _flat(new._replace(status=None)))
         return (new_rest, new.status), record
 
-    if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes
-        step = jax.checkpoint(contraction_tangents()(step))
+    if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
+        # backward step reuses the saved factors of the solves instead of eliminating again
+        step = jax.checkpoint(contraction_tangents()(step),
+                              policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)

@@ -114,6 +114,17 @@ def test_gradient_wrt_npic_gains_matches_central_differences(params):
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
 
 
+def test_checkpointed_rollout_computes_the_same_trajectory(params):
+    """Scenario.remat (checkpoints; contraction and factor derivatives, for reverse mode)
+    changes how the rollout is differentiated, not what it computes: bit for bit. Its
+    gradients: tests/test_tuning_model.py (rev against fwd mode and differences, slow)."""
+    scenario = BASE._replace(controller="npic", n_steps=300)
+    plain = jb.simulate_trajectory(params, scenario)
+    checkpointed = jb.simulate_trajectory(params, scenario._replace(remat=True))
+    for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(checkpointed)):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_bad_scenario_is_rejected(params):
     with pytest.raises(ValueError, match="controller"):
         jb.simulate(params, BASE._replace(controller="fic"))

@@ -84,6 +84,18 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
         g_ref = jax.grad(loss, argnums=(1, 2))(ref, a, f)
         for x, y in zip(g_ours, g_ref):
             np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9 * np.max(np.abs(y)))
+    # for reverse mode (contraction_tangents) the derivatives use the elimination's own
+    # factors: the same values bit for bit, the same derivatives to round-off
+    from jaxbrace._linalg import contraction_tangents
+    for solve, a in [(solve_block_lower_bidiagonal_transpose, jac), (solve_block_tridiagonal_spd, mass)]:
+        loss = lambda a, b: jnp.sum(jnp.sin(solve(a, b)) * jnp.cos(a).sum())  # noqa: E731
+        plain = [jax.jit(solve)(a, f), *jax.grad(loss, argnums=(0, 1))(a, f), *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
+        with contraction_tangents():
+            factored = [jax.jit(solve)(a, f), *jax.grad(loss, argnums=(0, 1))(a, f),
+                        *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
+        assert np.array_equal(factored[0], plain[0])
+        for x, y in zip(factored[1:], plain[1:]):
+            np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13 * np.max(np.abs(y)))
     # the batched Gauss-Jordan pivots: a zero leading entry
     a = np.array([[[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]]] * 2)
     b = np.ones((2, 3, 2))
