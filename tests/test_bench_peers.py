@@ -51,3 +51,24 @@ def test_paired_ratio_is_the_median_of_per_pair_ratios():
     assert max(ours) > 2 * min(ours)  # the loaded pair shows in the times ...
     assert ratio["median"] == pytest.approx(1.0, rel=0.15)  # ... not in the ratio (0.02/2 / 0.01)
     assert ratio["min"] <= ratio["median"] <= ratio["max"]
+
+
+def test_scan_body_op_count_reads_both_loops_of_a_checkpointed_gradient():
+    """The bench's op counter: a rollout has one step loop; the gradient of a checkpointed
+    one has two (forward pass, backward), the backward the longer, each counted apart."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbrace.experiments.bench import scan_body_op_count
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(4, 4)))
+
+    def loss(x):
+        step = jax.checkpoint(lambda c, _: (jnp.tanh(a @ c) * x, None))
+        return jnp.sum(jax.lax.scan(step, jnp.ones(4), None, length=50)[0])
+
+    forward = scan_body_op_count(jax.jit(loss).lower(1.0).compile().as_text())
+    grad_hlo = jax.jit(jax.grad(loss)).lower(1.0).compile().as_text()
+    backward, forward_pass = scan_body_op_count(grad_hlo), scan_body_op_count(grad_hlo, rank=1)
+    assert forward["total"] >= 1 and forward.get("dot", 0) >= 1
+    assert backward["total"] > forward_pass["total"] >= forward["total"]

@@ -169,10 +169,11 @@ def hlo_index(hlo_text: str):
     return comps, insts
 
 
-def scan_body_op_count(hlo_text: str) -> dict:
+def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     """XLA operations executed per step of the rollout's scan.
 
-    The step is the body of the longest while loop; it counts the instructions that do
+    The step is the body of the longest while loop (`rank` 1: the next longest, e.g. a
+    checkpointed gradient's forward pass beside its backward loop); it counts the instructions that do
     work (not get-tuple-element, bitcast, constant, tuple, parameter); a while loop nested
     in it counts with its body's ops times its known trip count. The rollout runs its steps
     in blocks (an outer loop over blocks of periods, which draws the sensor noise of a
@@ -206,7 +207,7 @@ def scan_body_op_count(hlo_text: str) -> dict:
               for name, ls in comps.items() for l in ls if " while(" in l]
     if not whiles:
         return {"total": 0}
-    _, body, _ = max(whiles, key=lambda w: len(comps.get(w[1], [])))
+    _, body, _ = sorted(whiles, key=lambda w: -len(comps.get(w[1], [])))[min(rank, len(whiles) - 1)]
     counts = {k: float(v) for k, v in ops(body).items()}
     for outer, inner, line in whiles:  # the block loop around the step loop
         if inner == body:
@@ -421,7 +422,8 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         res["gradients"]["modes"][name] = dict(
             s=float(np.median(grad_us)) * 1e-6, multiple_of_forward=ratio["median"],
             paired_with_forward=ratio, compile_s=comp_s, xla_bytes=_memory_bytes(c),
-            finite=bool(np.all(np.isfinite(g))), longest_loop_body_ops=scan_body_op_count(c.as_text()))
+            finite=bool(np.all(np.isfinite(g))), longest_loop_body_ops=scan_body_op_count(c.as_text()),
+            second_loop_body_ops=scan_body_op_count(c.as_text(), rank=1))
         log(f"gradient {name}: {ratio['median']:.2f} x forward, compile {comp_s:.1f} s")
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
@@ -583,14 +585,28 @@ def _fmt(v, digits=3):
 
 
 def _backward_ops_sentence(res) -> str:
-    """The checkpointed gradient's backward step in XLA operations, beside the forward step's."""
+    """The checkpointed gradient's steps in XLA operations beside the rollout's, and the
+    bound that puts on its multiple."""
     mode = res["gradients"]["modes"].get("reverse, checkpointed", {})
     ops = mode.get("longest_loop_body_ops")  # absent in a bench.json of before 2026-12-17
     if ops is None:
         return "several times the forward step's XLA operations"
-    return (f"{ops['total']:.0f} XLA operations per step ({ops['total'] / res['single']['scan_body_ops']['total']:.1f}x "
-            "the forward step's; the small products' derivatives are contractions there, "
-            "`jaxbrace._linalg.contraction_tangents`)")
+    single = res["single"]["scan_body_ops"]["total"]
+    text = (f"{ops['total']:.0f} XLA operations per step ({ops['total'] / single:.1f}x "
+            "the forward step's; the small products' derivatives are contractions there and the "
+            "solves' derivatives reuse their factors, `jaxbrace._linalg.contraction_tangents`)")
+    forward = mode.get("second_loop_body_ops")  # absent before 2026-12-18
+    if forward is None:
+        return text
+    total = (ops["total"] + forward["total"]) / single
+    return (text + f"; with the gradient's forward pass ({forward['total']:.0f} operations, the "
+            f"step and the values it keeps) that is {total:.1f}x the rollout's operations. "
+            "A checkpointed gradient runs each step twice (the forward pass and its "
+            "recomputation) and then the step's transpose, which needs about one operation "
+            "per operand of each product: that puts its floor near 3x the rollout's "
+            "operations, so the 3x target would need a nearly free transpose or no "
+            "recomputation (keeping every intermediate instead: the 'reverse, no checkpoint' "
+            "row below, whose stores cost more than the recomputation)")
 
 
 def _paired_sentence(p) -> str:
