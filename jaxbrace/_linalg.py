@@ -189,11 +189,6 @@ def contraction_tangents():
         _CONTRACTION_TANGENTS.reset(token)
 
 
-def contraction_tangents_active() -> bool:
-    """Whether the code being traced is inside `contraction_tangents()`."""
-    return _CONTRACTION_TANGENTS.get()
-
-
 def small_product(unrolled, contraction):
     """`unrolled(a, b)`; traced inside `contraction_tangents()`, the same product with
     `contraction` derivatives (`with_dot_tangent`)."""

@@ -4,12 +4,7 @@ Every function is smooth at theta = 0 (Taylor branch), so that jit, grad and the
 third derivatives needed by the Christoffel symbols stay finite at the home pose.
 """
 
-import math
-
-import jax
 import jax.numpy as jnp
-
-from ._linalg import contraction_tangents_active
 
 # Below this |theta|^2 the Taylor series (to theta^6) is used; its truncation error
 # there is ~1e-16, and above it the closed forms lose at most ~1e-11 to cancellation.
@@ -31,16 +26,7 @@ def skew(v):
 
 
 def _rodrigues_coefficients(theta):
-    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 for t = |theta|.
-
-    Traced inside `contraction_tangents()` (for reverse mode), the same values with their
-    derivative written in closed form (`_rodrigues_with_closed_tangent`)."""
-    if contraction_tangents_active():
-        return _rodrigues_with_closed_tangent(theta)
-    return _rodrigues_values(theta)
-
-
-def _rodrigues_values(theta):
+    """A = sin t / t, B = (1 - cos t) / t^2, C = (t - sin t) / t^3 for t = |theta|."""
     t2 = jnp.sum(theta * theta, axis=-1)
     small = t2 < _SMALL_ANGLE_SQ
     t2_safe = jnp.where(small, 1.0, t2)  # keeps the unused branch's gradient finite
@@ -57,47 +43,6 @@ def _rodrigues_values(theta):
         jnp.where(small, b_taylor, b_exact),
         jnp.where(small, c_taylor, c_exact),
     )
-
-
-# The closed forms of dA/dx, dB/dx and dC/dx below lose digits to cancellation for small
-# x (the last two divide a difference of O(x) by x): below this x = |theta|^2 their series
-# (to x^8, truncation < 1e-19 relative) are used instead.
-_TANGENT_SERIES_SQ = 0.5
-_DA_SERIES = [(-1) ** k * k / math.factorial(2 * k + 1) for k in range(1, 10)]  # x^0 .. x^8
-_DB_SERIES = [(-1) ** k * k / math.factorial(2 * k + 2) for k in range(1, 10)]  # x^0 .. x^8
-_DC_SERIES = [(-1) ** k * k / math.factorial(2 * k + 3) for k in range(1, 10)]
-
-
-def _series(coefficients, x):
-    out = coefficients[-1]
-    for c in reversed(coefficients[:-1]):
-        out = out * x + c
-    return out
-
-
-@jax.custom_jvp
-def _rodrigues_with_closed_tangent(theta):
-    return _rodrigues_values(theta)
-
-
-@_rodrigues_with_closed_tangent.defjvp
-def _(primals, tangents):
-    """With x = |theta|^2: dA/dx = (C - B) / 2, dB/dx = (A - 2 B) / (2 x),
-    dC/dx = (B - 3 C) / (2 x) (from 1 - A = x C and cos t = 1 - x B), by their series for
-    small x; dx = 2 theta . dtheta. More accurate than autodiff through the closed forms
-    (mpmath: <= 4e-14 relative against up to 1.2e-7 just above the values' Taylor threshold). Elementwise, so that its transpose fuses,
-    where reverse mode through both branches of every `where` takes ~30 XLA operations
-    per step."""
-    (theta,), (dtheta,) = primals, tangents
-    a, b, c = _rodrigues_values(theta)
-    x = jnp.sum(theta * theta, axis=-1)
-    small = x < _TANGENT_SERIES_SQ
-    x_safe = jnp.where(small, 1.0, x)
-    da = jnp.where(small, _series(_DA_SERIES, x), 0.5 * (c - b))
-    db = jnp.where(small, _series(_DB_SERIES, x), (a - 2.0 * b) / (2.0 * x_safe))
-    dc = jnp.where(small, _series(_DC_SERIES, x), (b - 3.0 * c) / (2.0 * x_safe))
-    dx = 2.0 * jnp.sum(theta * dtheta, axis=-1)
-    return (a, b, c), (da * dx, db * dx, dc * dx)
 
 
 def _skew_squared(theta):

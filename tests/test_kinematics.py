@@ -96,33 +96,3 @@ def test_forward_kinematics_vmaps(brace, rng):
 def test_platforms_well_conditioned_at_home(brace, k):
     conds = np.asarray(jb.platform_condition_numbers(brace, jnp.zeros(18)))
     assert 1 <= conds[k] < 100
-
-
-def test_rodrigues_closed_tangent_matches_the_series_on_both_sides_of_each_threshold():
-    """Inside contraction_tangents() the Rodrigues coefficients A, B, C keep their values
-    bit for bit and take their derivative in closed form (`_rotation`): against the
-    derivatives of their power series summed in NumPy to 30 terms (no cancellation), from
-    |theta|^2 = 1e-8 to 9, either side of the values' (1e-4) and the tangent's (0.5)
-    thresholds; autodiff through the closed forms loses up to ~1e-7 just above 1e-4."""
-    import math
-
-    from jaxbrace._linalg import contraction_tangents
-    from jaxbrace._rotation import _rodrigues_coefficients
-
-    def series_derivatives(x):  # d/dx of sum_k (-x)^k / (2k + 1 + j)!, j = 0, 1, 2
-        return np.array([sum((-1) ** k * k * x ** (k - 1) / math.factorial(2 * k + 1 + j) for k in range(1, 30))
-                         for j in range(3)])
-
-    direction = np.array([0.48, -0.6, 0.64])  # unit
-    for x in [1e-8, 5e-5, 0.99e-4, 1.01e-4, 1e-3, 0.1, 0.49, 0.51, 2.0, 9.0]:
-        theta = jnp.asarray(np.sqrt(x) * direction)
-        coefficients = lambda t: jnp.stack(_rodrigues_coefficients(t))  # noqa: E731
-        plain = coefficients(theta)
-        with contraction_tangents():
-            value, tangent = jax.jvp(coefficients, (theta,), (jnp.asarray(direction),))
-            cotangent = jax.grad(lambda t: jnp.sum(coefficients(t) * jnp.array([1.0, -2.0, 3.0])))(theta)
-        assert np.array_equal(value, plain)
-        expected = series_derivatives(x) * 2.0 * np.sqrt(x)  # dx = 2 theta . direction = 2 sqrt(x)
-        np.testing.assert_allclose(tangent, expected, rtol=1e-13, atol=1e-17)
-        np.testing.assert_allclose(cotangent, 2.0 * np.asarray(theta) * (series_derivatives(x) @ [1.0, -2.0, 3.0]),
-                                   rtol=1e-13, atol=1e-17)
