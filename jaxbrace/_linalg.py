@@ -177,7 +177,7 @@ _CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=F
 @contextlib.contextmanager
 def contraction_tangents():
     """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
-    contraction derivatives (`with_dot_tangent`), and the brace's two structured solves
+    contraction derivatives (`with_dot_tangent`) and the brace's two structured solves
     with derivatives by their own factors (`_factor_tangent_solve`): for code that will be
     differentiated in reverse mode. The choice is made when a function is traced; evaluating is unchanged,
     bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
@@ -321,7 +321,8 @@ def solve_block_lower_bidiagonal_transpose(jac, f):
     pivoted Gauss-Jordan gives J_kk^-T [f_k | J_{k+1,k}^T] for every k, then tau follows from
     the last platform down (two 6 x 6 mat-vecs). Derivatives by implicit differentiation
     (`lax.custom_linear_solve`, as `solve`): the transposed system J x = g is the same
-    elimination run forwards.
+    elimination run forwards; in reverse mode (`contraction_tangents`) by the elimination's
+    own factors instead (`_factor_tangent_solve`).
     """
     jac, f = jnp.asarray(jac), jnp.asarray(f)
     if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
@@ -417,7 +418,9 @@ def solve_block_tridiagonal_spd(a, b):
     (a_kk^-1 [a_k2 | b_k], k = 1, 3), leaving the 6 x 6 Schur complement of the middle
     ring, S = a_22 - a_21 a_11^-1 a_12 - a_23 a_33^-1 a_32 (SPD), then one more.
     No pivoting: positive pivots throughout, as for a Cholesky factorisation.
-    Derivatives by implicit differentiation (`lax.custom_linear_solve`, symmetric).
+    Derivatives by implicit differentiation (`lax.custom_linear_solve`, symmetric); in
+    reverse mode (`contraction_tangents`) by the eliminations' own factors instead
+    (`_factor_tangent_solve`).
     """
     a, b = jnp.asarray(a), jnp.asarray(b)
     if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
