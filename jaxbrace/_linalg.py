@@ -121,7 +121,8 @@ def with_dot_tangent(unrolled, contraction):
     """The bilinear product `unrolled(a, b)` with its derivative written by `contraction`.
 
     `unrolled` is a product written as elementwise multiply-adds (it fuses with its
-    neighbours in the rollout's step); `contraction` is the same product as one einsum.
+    neighbours in the rollout's step); `contraction` is the same product as one einsum
+    (or one broadcast product and sum, `_mm_multiply_reduce`).
     Evaluating, nothing changes. Differentiating, the tangent is
     contraction(da, b) + contraction(a, db) (a bilinear map's derivative), whose transpose
     is again one contraction per operand, where reverse mode through the multiply-adds
@@ -221,7 +222,19 @@ def mm(a, b):
     return _mm_small(a, b)
 
 
-_mm_small = small_product(_mm_unrolled, jnp.matmul)
+def _mm_multiply_reduce(a, b):
+    """a @ b as a broadcast product summed over k: the contraction form of `mm`'s derivative.
+    Its transpose is elementwise products and sums, which fuse; as `jnp.matmul` every
+    batch of 3 x 3 products was a dot of its own (XLA CPU runs each as a library call).
+    On the 2000-step NPIC gradient (remat): backward step 424 -> 382 XLA operations (dots
+    88 -> 59), 0.96x the time (min of 21 interleaved runs), unchanged vmapped over 16
+    patients, the same gradient bit for bit. Tried and slower: `mv` in this form (1.08x,
+    with the cross product's tangent written as multiply-adds), the cross product as a
+    Levi-Civita product and sum (1.5x vmapped over 16 patients)."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+_mm_small = small_product(_mm_unrolled, _mm_multiply_reduce)
 
 
 def gauss_jordan(a, b, pivoting: bool = True):
