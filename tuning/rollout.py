@@ -1,6 +1,7 @@
 """The closed-loop rollout for tuning: the core's `simulate_trajectory` with each control
 period wrapped in `jax.checkpoint` (Scenario.remat), so reverse-mode memory is one carry
-per step instead of every intermediate of the Lagrangian dynamics.
+and the two linear solves' factors per step (~4 kB) instead of every intermediate of the
+Lagrangian dynamics.
 """
 
 import jaxbrace as jb
