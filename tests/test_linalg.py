@@ -89,9 +89,10 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     from jaxbrace._linalg import contraction_tangents
     for solve, a in [(solve_block_lower_bidiagonal_transpose, jac), (solve_block_tridiagonal_spd, mass)]:
         loss = lambda a, b: jnp.sum(jnp.sin(solve(a, b)) * jnp.cos(a).sum())  # noqa: E731
-        plain = [jax.jit(solve)(a, f), *jax.grad(loss, argnums=(0, 1))(a, f), *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
+        # a new lambda per jit: a jitted function's trace is cached across the context switch
+        plain = [jax.jit(lambda a, b: solve(a, b))(a, f), *jax.grad(loss, argnums=(0, 1))(a, f), *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
         with contraction_tangents():
-            factored = [jax.jit(solve)(a, f), *jax.grad(loss, argnums=(0, 1))(a, f),
+            factored = [jax.jit(lambda a, b: solve(a, b))(a, f), *jax.grad(loss, argnums=(0, 1))(a, f),
                         *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
         assert np.array_equal(factored[0], plain[0])
         for x, y in zip(factored[1:], plain[1:]):
