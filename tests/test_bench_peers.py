@@ -72,3 +72,43 @@ def test_scan_body_op_count_reads_both_loops_of_a_checkpointed_gradient():
     backward, forward_pass = scan_body_op_count(grad_hlo), scan_body_op_count(grad_hlo, rank=1)
     assert forward["total"] >= 1 and forward.get("dot", 0) >= 1
     assert backward["total"] > forward_pass["total"] >= forward["total"]
+
+
+_TOY_HLO = """HloModule toy
+
+%branch_small (x: f64[3]) -> f64[3] {
+  %x = f64[3]{0} parameter(0)
+  ROOT %n = f64[3]{0} negate(%x)
+}
+
+%branch_large (y: f64[3]) -> f64[3] {
+  %y = f64[3]{0} parameter(0)
+  %s = f64[3]{0} sine(%y)
+  %c = f64[3]{0} cosine(%s)
+  ROOT %e = f64[3]{0} exponential(%c)
+}
+
+%body (p: (s64[], f64[3])) -> (s64[], f64[3]) {
+  %p = (s64[], f64[3]{0}) parameter(0)
+  %a = f64[3]{0} get-tuple-element(%p), index=1
+  %two = (f64[3]{0}, s64[3]{0}) fusion(%a), kind=kLoop, calls=%fc
+  %one = f64[3]{0} fusion(%a), kind=kLoop, calls=%fc
+  %pick = (f64[3]{0}) conditional(%i, %a, %a), branch_computations={%branch_small, %branch_large}
+  ROOT %t = (s64[], f64[3]{0}) tuple(%i, %one)
+}
+
+ENTRY %main (q: (s64[], f64[3])) -> (s64[], f64[3]) {
+  %q = (s64[], f64[3]{0}) parameter(0)
+  ROOT %w = (s64[], f64[3]{0}) while(%q), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"10"}}
+}
+"""
+
+
+def test_scan_body_op_count_counts_tuple_shaped_ops_and_a_conditional_s_largest_branch():
+    """Multi-output fusions print a tuple shape ("(f64[3]{0}, s64[3]{0}) fusion(") and were
+    not counted before 2026-12-18; a conditional counts with its largest branch."""
+    from jaxbrace.experiments.bench import scan_body_op_count
+
+    counts = scan_body_op_count(_TOY_HLO)
+    assert counts["fusion"] == 2 and counts["conditional"] == 1
+    assert counts["total"] == 2 + 1 + 3  # the two fusions, the conditional, sine-cosine-exp

@@ -151,6 +151,9 @@ def _memory_bytes(compiled):
 
 
 _KERNEL_FREE = {"get-tuple-element", "bitcast", "constant", "tuple", "parameter"}
+# "%name = SHAPE opcode(": SHAPE is one array or a tuple of them, e.g. a multi-output fusion's
+# "(f64[3]{0}, s64[3]{0})" (one level of nesting allowed)
+_OPCODE = re.compile(r"= (?:\((?:[^()]|\([^()]*\))*\)|\S+) ([\w\-]+)\(")
 
 
 def hlo_index(hlo_text: str):
@@ -175,7 +178,8 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     The step is the body of the longest while loop (`rank` 1: the next longest, e.g. a
     checkpointed gradient's forward pass beside its backward loop); it counts the instructions that do
     work (not get-tuple-element, bitcast, constant, tuple, parameter); a while loop nested
-    in it counts with its body's ops times its known trip count. The rollout runs its steps
+    in it counts with its body's ops times its known trip count, a conditional with its
+    largest branch's (an upper bound: it runs one). The rollout runs its steps
     in blocks (an outer loop over blocks of periods, which draws the sensor noise of a
     block at once): the outer body's own ops count divided by the block length.
     """
@@ -188,10 +192,19 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     def ops(name, seen=(), skip_body=None):
         counts = {}
         for line in comps.get(name, []):
-            m = re.search(r"= \S+ ([\w\-]+)\(", line)
+            m = _OPCODE.search(line)
             if not m or m.group(1) in _KERNEL_FREE:
                 continue
             op = m.group(1)
+            if op == "conditional":  # it runs one branch: count the largest
+                names = re.search(r"branch_computations=\{([^}]*)\}", line)
+                names = (names.group(1).split(",") if names else
+                         re.search(r"true_computation=(%?[\w.\-]+), false_computation=(%?[\w.\-]+)", line).groups())
+                branches = [ops(n.strip().lstrip("%"), seen + (name,)) for n in names]
+                counts[op] = counts.get(op, 0) + 1
+                for k, v in max(branches, key=lambda c: sum(c.values())).items():
+                    counts[k] = counts.get(k, 0) + v
+                continue
             if op == "while":
                 body = re.search(r"body=%?([\w.\-]+)", line).group(1)
                 if body == skip_body or name in seen:
