@@ -179,9 +179,9 @@ _CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=F
 def contraction_tangents():
     """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
     contraction derivatives (`with_dot_tangent`) and the brace's two structured solves
-    with derivatives by their own factors (`_factor_tangent_solve`): for code that will be
-    differentiated in reverse mode. The choice is made when a function is traced; evaluating is unchanged,
-    bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
+    with derivatives by their own factors (`_factor_tangent_solve`), each through
+    `reverse_mode_variant`: for code that will be differentiated in reverse mode. The
+    choice is made when a function is traced; evaluating is unchanged, bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
     wraps its step when `Scenario.remat` is set."""
     token = _CONTRACTION_TANGENTS.set(True)
     try:
@@ -190,14 +190,18 @@ def contraction_tangents():
         _CONTRACTION_TANGENTS.reset(token)
 
 
+def reverse_mode_variant(plain, reverse):
+    """`plain(*args)`; traced inside `contraction_tangents()`, `reverse(*args)`: the same
+    values with derivatives written for reverse mode."""
+    def chosen(*args):
+        return (reverse if _CONTRACTION_TANGENTS.get() else plain)(*args)
+    return chosen
+
+
 def small_product(unrolled, contraction):
     """`unrolled(a, b)`; traced inside `contraction_tangents()`, the same product with
     `contraction` derivatives (`with_dot_tangent`)."""
-    differentiable = with_dot_tangent(unrolled, contraction)
-
-    def product(a, b):
-        return (differentiable if _CONTRACTION_TANGENTS.get() else unrolled)(a, b)
-    return product
+    return reverse_mode_variant(unrolled, with_dot_tangent(unrolled, contraction))
 
 
 def mv(a, x):
@@ -337,9 +341,10 @@ def solve_block_lower_bidiagonal_transpose(jac, f):
     elimination run forwards; in reverse mode (`contraction_tangents`) by the elimination's
     own factors instead (`_factor_tangent_solve`).
     """
-    jac, f = jnp.asarray(jac), jnp.asarray(f)
-    if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
-        return _jt_solve_factor_tangent(jac, f)
+    return _jt_solve(jnp.asarray(jac), jnp.asarray(f))
+
+
+def _jt_implicit(jac, f):
     fixed = jax.lax.stop_gradient(jac)
     return jax.lax.custom_linear_solve(
         lambda x: mv(jac.T, x), f,
@@ -364,12 +369,16 @@ def _tridiagonal_elimination(a, b, factors: bool = False):
     back = jnp.stack([blocks[1, 0], blocks[1, 2]])  # a_21, a_23
     schur = blocks[1, 1] - jnp.sum(mm(back, xc), axis=0)
     r = bb[1] - jnp.sum(mv(back, y), axis=0)
-    middle = gauss_jordan(schur, jnp.concatenate([r[:, None]] + ([eye] if factors else []), axis=-1),
-                          pivoting=False)
-    x2 = middle[:, 0]
-    x13 = y - mv(xc, x2)
-    x = jnp.concatenate([x13[0], x2, x13[1]])
+    columns = [r[:, None]] + ([eye] if factors else [])
+    middle = gauss_jordan(schur, jnp.concatenate(columns, axis=-1), pivoting=False)
+    x = _outer_rings_back(y, xc, middle[:, 0], mv)
     return (x, (reduced[..., 7:], xc, back, middle[:, 1:])) if factors else x
+
+
+def _outer_rings_back(y, xc, x2, product):
+    """x (18,) from the middle ring's x2 (6,): x_k = y_k - (a_kk^-1 a_k2) x2, k = 1, 3."""
+    x13 = y - product(xc, x2)
+    return jnp.concatenate([x13[0], x2, x13[1]])
 
 
 def _tridiagonal_apply_factors(factors, r):
@@ -379,8 +388,7 @@ def _tridiagonal_apply_factors(factors, r):
     rr = r.reshape(3, 6)
     y = _mv_contraction(outer_inverse, jnp.stack([rr[0], rr[2]]))
     x2 = _mv_contraction(schur_inverse, rr[1] - jnp.sum(_mv_contraction(back, y), axis=0))
-    x13 = y - _mv_contraction(xc, x2)
-    return jnp.concatenate([x13[0], x2, x13[1]])
+    return _outer_rings_back(y, xc, x2, _mv_contraction)
 
 
 SOLVE_FACTORS = "linear_solve_factors"  # checkpoint name of a factor-tangent solve's (x, factors)
@@ -392,8 +400,8 @@ def _factor_tangent_solve(solve_with_factors, apply_factors, tangent_matvec):
     reverse mode transposes a few products instead of running a transposed elimination.
     The jvp rule names (x, factors) `SOLVE_FACTORS`, so that a checkpoint policy can keep
     them and the backward step needs no elimination at all: on the 2000-step NPIC loss
-    (remat, 2 cores) the backward step 521 -> 424 XLA operations, the forward one 156 ->
-    167 (the saved values), the gradient 0.91x the time (min of 9 interleaved runs), its
+    (remat, 2 cores) the backward step 531 -> 424 XLA operations, the forward pass 166 ->
+    177 (the saved values), the gradient 0.91x the time (min of 9 interleaved runs), its
     memory 0.107 -> 0.293 GiB for 16 patients x 3000 steps.
 
     Args:
@@ -414,13 +422,9 @@ def _factor_tangent_solve(solve_with_factors, apply_factors, tangent_matvec):
     return solve
 
 
-_jt_solve_factor_tangent = _factor_tangent_solve(
+_jt_solve = reverse_mode_variant(_jt_implicit, _factor_tangent_solve(
     lambda jac, f: _jt_back_substitution(jac, f, factors=True), _jt_apply_factors,
-    lambda djac, tau: jnp.einsum("ji,j->i", djac, tau))  # (d J)^T tau
-
-_tridiagonal_solve_factor_tangent = _factor_tangent_solve(
-    lambda a, b: _tridiagonal_elimination(a, b, factors=True), _tridiagonal_apply_factors,
-    lambda da, x: jnp.einsum("ij,j->i", da, x))
+    lambda djac, tau: jnp.einsum("ji,j->i", djac, tau)))  # (d J)^T tau
 
 
 def solve_block_tridiagonal_spd(a, b):
@@ -435,9 +439,15 @@ def solve_block_tridiagonal_spd(a, b):
     reverse mode (`contraction_tangents`) by the eliminations' own factors instead
     (`_factor_tangent_solve`).
     """
-    a, b = jnp.asarray(a), jnp.asarray(b)
-    if _CONTRACTION_TANGENTS.get():  # for reverse mode: the tangent by the factors
-        return _tridiagonal_solve_factor_tangent(a, b)
+    return _tridiagonal_solve(jnp.asarray(a), jnp.asarray(b))
+
+
+def _tridiagonal_implicit(a, b):
     fixed = jax.lax.stop_gradient(a)
     return jax.lax.custom_linear_solve(
         lambda x: mv(a, x), b, solve=lambda _, v: _tridiagonal_elimination(fixed, v), symmetric=True)
+
+
+_tridiagonal_solve = reverse_mode_variant(_tridiagonal_implicit, _factor_tangent_solve(
+    lambda a, b: _tridiagonal_elimination(a, b, factors=True), _tridiagonal_apply_factors,
+    lambda da, x: jnp.einsum("ij,j->i", da, x)))
