@@ -209,3 +209,4 @@ from ._devices import replicated as replicated
 from ._devices import shard_batch as shard_batch
 from ._devices import use_cpu_devices as use_cpu_devices
 from ._devices import use_compile_cache as use_compile_cache
+from ._devices import use_fast_compile as use_fast_compile

@@ -44,11 +44,57 @@ def use_cpu_devices(n: int | None = None) -> int:
     return len(jax.devices())
 
 
+# XLA's CPU backend emits its loop fusions with the MLIR "fusion emitters" by default; its
+# older elemental emitter compiles this project's programs in less time at nearly the same
+# run time (2026-12-18, jaxlib 0.10.2, 2 cores, fresh processes alternately: lower + compile
+# of the 2,000-step NPIC rollout 5.3-5.6 -> 3.7-4.2 s, of its checkpointed gradient
+# 15.7-16.2 -> 11.7-13.4 s; the gradient runs 1.02-1.03x as long, the rollout and 100
+# vmapped patients within the machine's noise; results within 1e-14; `jaxbrace bench`
+# measures both). The flag is XLA's, so it is set only with the jaxlib it was measured on
+# (XLA aborts the process on an unknown flag in XLA_FLAGS).
+FAST_COMPILE_FLAG = "xla_cpu_use_fusion_emitters"
+FAST_COMPILE_ENV = "JAXBRACE_FAST_COMPILE"  # "off": leave XLA's default emitters
+_FAST_COMPILE_JAXLIB = ((0, 10),)  # jaxlib (major, minor) versions that have the flag
+
+
+def use_fast_compile(on: bool | None = None) -> bool:
+    """Make XLA compile with its older CPU loop emitter (a quarter to a third less compile
+    time here, nearly the same run time); returns whether it is in effect.
+
+    on: None reads $JAXBRACE_FAST_COMPILE ("off" turns it off; default on). Like
+    `use_cpu_devices`, it must run before JAX starts its backend, and it leaves an
+    XLA_FLAGS that already sets the flag as it is. The command-line entry points call it.
+    One program compiles with the default emitters anyway by
+    `jax.jit(f).lower(x).compile(compiler_options={"xla_cpu_use_fusion_emitters": True})`.
+    """
+    if on is None:
+        on = not _means_off(os.environ.get(FAST_COMPILE_ENV, "on"))
+    flags = os.environ.get("XLA_FLAGS", "")
+    if FAST_COMPILE_FLAG in flags:  # the user's choice
+        return f"--{FAST_COMPILE_FLAG}=false" in flags
+    if not on:
+        return False
+    import jaxlib
+    from jax._src import xla_bridge
+
+    version = tuple(int(v) for v in jaxlib.__version__.split(".")[:2])
+    if version not in _FAST_COMPILE_JAXLIB:
+        warnings.warn(f"use_fast_compile: not measured with jaxlib {jaxlib.__version__}; "
+                      "compiling with XLA's default emitters", stacklevel=2)
+        return False
+    if xla_bridge.backends_are_initialized():
+        warnings.warn("use_fast_compile: the JAX backend is already running; call it before "
+                      "any JAX computation", stacklevel=2)
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} --{FAST_COMPILE_FLAG}=false".strip()
+    return True
+
+
 COMPILE_CACHE_ENV = "JAXBRACE_COMPILE_CACHE"  # a folder, or "off"
 
 
-def _cache_off(text) -> bool:
-    """Whether a cache setting means no cache ("off", "none", "0" or empty)."""
+def _means_off(text) -> bool:
+    """Whether a setting means off ("off", "none", "0" or empty)."""
     return str(text).strip().lower() in ("", "off", "0", "none")
 
 
@@ -57,7 +103,7 @@ def default_compile_cache() -> str | None:
     none), else $XDG_CACHE_HOME/jaxbrace/xla (~/.cache/jaxbrace/xla)."""
     env = os.environ.get(COMPILE_CACHE_ENV)
     if env is not None:
-        return None if _cache_off(env) else env
+        return None if _means_off(env) else env
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return os.path.join(base, "jaxbrace", "xla")
 
@@ -72,7 +118,7 @@ def use_compile_cache(path: str | None = None) -> str | None:
     stale entry is never used. Call it before the first compilation of the process.
     """
     path = default_compile_cache() if path is None else path
-    if path is None or _cache_off(path):
+    if path is None or _means_off(path):
         return None
     try:
         os.makedirs(path, exist_ok=True)

@@ -38,3 +38,38 @@ def test_cache_folder_defaults_and_off(monkeypatch, tmp_path):
     assert default_compile_cache() == str(tmp_path / "jaxbrace" / "xla")
     monkeypatch.setenv(COMPILE_CACHE_ENV, str(tmp_path / "elsewhere"))
     assert default_compile_cache() == str(tmp_path / "elsewhere")
+
+
+_FAST_COMPILE_PROBE = """
+import os, warnings
+import jaxbrace as jb
+before = jb.use_fast_compile()
+import jax
+jax.numpy.zeros(1).block_until_ready()  # the backend starts with the flags it has now
+compiled = jax.jit(lambda x: x + 1).lower(1.0).compile()
+with warnings.catch_warnings(record=True) as caught:
+    warnings.simplefilter("always")
+    late = jb.use_fast_compile(True)
+print(before, late, len(caught), repr(os.environ.get("XLA_FLAGS", "")))
+"""
+
+
+def _fast_compile_probe(**env_changes):
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", jb._devices.FAST_COMPILE_ENV)}
+    env.update(env_changes)
+    out = subprocess.run([sys.executable, "-c", _FAST_COMPILE_PROBE], check=True, env=env,
+                         capture_output=True, text=True).stdout.split()
+    return out[0] == "True", out[1] == "True", int(out[2]), " ".join(out[3:]).strip("'")
+
+
+def test_fast_compile_sets_the_flag_once_and_respects_the_user_s_choice():
+    flag = f"--{jb._devices.FAST_COMPILE_FLAG}=false"
+    # default: set before the backend starts; a later call, once it runs, warns and reports it
+    # as in effect (the flag is there) without touching XLA_FLAGS again
+    assert _fast_compile_probe() == (True, True, 0, flag)
+    # $JAXBRACE_FAST_COMPILE=off: XLA's default emitters, XLA_FLAGS untouched; asking for the
+    # flag once the backend runs warns and changes nothing
+    assert _fast_compile_probe(JAXBRACE_FAST_COMPILE="off") == (False, False, 1, "")
+    # the user's own setting of the flag wins either way
+    own = f"--{jb._devices.FAST_COMPILE_FLAG}=true"
+    assert _fast_compile_probe(XLA_FLAGS=own) == (False, False, 0, own)

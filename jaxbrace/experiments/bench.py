@@ -112,6 +112,7 @@ def benchmark_case():
 _CACHED_COMPILE = """
 import sys, time
 import jaxbrace as jb
+jb.use_fast_compile()
 jb.use_compile_cache(sys.argv[1])
 import jax
 from jaxbrace.experiments.bench import benchmark_case
@@ -134,11 +135,30 @@ def _persistent_cache_compile_s(n_steps: int):
                            .stdout.split()[-1]) for _ in range(2))
 
 
-def _compile(jitted, *args):
-    """(compiled, seconds) of jitted.lower(*args).compile()."""
+def _compile(jitted, *args, options=None):
+    """(compiled, seconds) of jitted.lower(*args).compile(compiler_options=options)."""
     t = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
+    compiled = jitted.lower(*args).compile(compiler_options=options)
     return compiled, time.perf_counter() - t
+
+
+# The compile option that undoes `jb.use_fast_compile` for one program (its docstring).
+_DEFAULT_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
+
+
+def _default_emitters(make_jitted, arg, fast_compiled, n_per_call, pairs, fast_compile):
+    """With `jb.use_fast_compile` in effect (fast_compile): the same program compiled with
+    XLA's default CPU emitters (a fresh trace, so lower + compile as the first compile), and
+    its run time against the fast-compiled one's, alternately. None when it is not in effect."""
+    if not fast_compile:
+        return None
+    import jax
+
+    default, compile_s = _compile(make_jitted(), arg, options=_DEFAULT_EMITTERS)
+    jax.block_until_ready(default(arg))
+    _, _, ratio = _paired(lambda: jax.block_until_ready(fast_compiled(arg)), n_per_call,
+                          lambda: jax.block_until_ready(default(arg)), n_per_call, pairs)
+    return dict(compile_s=compile_s, run_time_fast_over_default=ratio)
 
 
 def _memory_bytes(compiled):
@@ -293,6 +313,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     """
     import jaxbrace as jb
 
+    fast_compile = jb.use_fast_compile()  # as the command line; before the backend starts
     n_devices = jb.use_cpu_devices(devices)
     import jax
     import jax.numpy as jnp
@@ -307,7 +328,8 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     batches = SIZES["batch_quick"] if quick else SIZES["batch"]
     t_start = time.perf_counter()
     res = dict(date_utc=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-               quick=bool(quick), xla_cpu_devices=n_devices, machine=_machine(), versions=_versions(),
+               quick=bool(quick), xla_cpu_devices=n_devices, xla_fast_compile=fast_compile,
+               xla_flags=os.environ.get("XLA_FLAGS", ""), machine=_machine(), versions=_versions(),
                scenario="NPIC, gain set 1, semi-implicit Euler, dt = 1 ms, full model with limb masses")
 
     base, params, sc0 = benchmark_case()
@@ -341,8 +363,10 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     # 1. one rollout ------------------------------------------------------------------
     n1 = size["single_steps"]
     sc1 = sc0._replace(n_steps=n1)
-    roll = jax.jit(lambda p: jb.simulate(p, sc1)[1].position_mpe)
-    compiled, compile_s = _compile(roll, params)
+    def make_roll():
+        return jax.jit(lambda p: jb.simulate(p, sc1)[1].position_mpe)
+
+    compiled, compile_s = _compile(make_roll(), params)
     jax.block_until_ready(compiled(params))
     run_s = _median_time(lambda: jax.block_until_ready(compiled(params)))
     single_us = 1e6 * run_s / n1
@@ -352,6 +376,11 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
                                   size["pairs"])
     res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
                                                      ratio=ratio)
+    t = time.perf_counter()
+    make_roll().trace(params).lower()  # a fresh trace: JAX's share of the compile time
+    res["single"]["trace_and_lower_s"] = time.perf_counter() - t
+    res["single"]["default_emitters"] = _default_emitters(make_roll, params, compiled, n1, size["pairs"],
+                                                         fast_compile)
     cold, warm = _persistent_cache_compile_s(n1)
     res["single"]["persistent_cache_compile_s"] = dict(first_process=cold, second_process=warm)
     log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
@@ -419,8 +448,11 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     jax.block_until_ready(fwd_c(gains0))
     fwd_s = _median_time(lambda: jax.block_until_ready(fwd_c(gains0)))
     res["gradients"] = dict(n_steps=ng, forward_s=fwd_s, forward_compile_s=fwd_compile, modes={})
+    def make_checkpointed():
+        return jax.jit(jax.grad(lambda g: loss(g, scg._replace(remat=True))))
+
     modes = {
-        "reverse, checkpointed": jax.jit(jax.grad(lambda g: loss(g, scg._replace(remat=True)))),
+        "reverse, checkpointed": make_checkpointed(),
         "reverse, no checkpoint": jax.jit(jax.grad(lambda g: loss(g, scg))),
         "forward (9 tangents)": jax.jit(jax.jacfwd(lambda g: loss(g, scg))),
     }
@@ -438,6 +470,9 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             finite=bool(np.all(np.isfinite(g))), longest_loop_body_ops=scan_body_op_count(c.as_text()),
             second_loop_body_ops=scan_body_op_count(c.as_text(), rank=1))
         log(f"gradient {name}: {ratio['median']:.2f} x forward, compile {comp_s:.1f} s")
+        if name == "reverse, checkpointed":
+            res["gradients"]["modes"][name]["default_emitters"] = _default_emitters(
+                make_checkpointed, gains0, c, 1, size["grad_pairs"], fast_compile)
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
@@ -630,6 +665,19 @@ def _paired_sentence(p) -> str:
             f"**{r['median']:.2f}x** (median; {r['min']:.2f}-{r['max']:.2f}x), the number the target reads. ")
 
 
+def _emitters_sentence(entry, compile_s, what) -> str:
+    """What `jb.use_fast_compile` changed for one program (README), or "" when not in effect."""
+    d = entry.get("default_emitters")
+    if not d:
+        return ""
+    r = d["run_time_fast_over_default"]
+    return (f"Compiled with XLA's default CPU emitters instead (without `jb.use_fast_compile`, "
+            f"which every command line sets) {what} takes {d['compile_s']:.2f} s to lower and "
+            f"compile against {compile_s:.2f} s; the run time with the older emitter over the "
+            f"default's, alternately ({r['pairs']} pairs): {r['median']:.3f}x "
+            f"({r['min']:.3f}-{r['max']:.3f}x). ")
+
+
 def _readme(res):
     s, lim, g = res["single"], res["limit"], res["gradients"]
     lines = [
@@ -684,8 +732,12 @@ def _readme(res):
         "batch as the last axis). Reverse mode adds a backward step: checkpointed, the "
         f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
-        "the model (and, for the gradient, its transpose); the command line's persistent "
-        "compilation cache removes them from every run after the first (see below).",
+        "the model (and, for the gradient, its transpose): "
+        f"{s.get('trace_and_lower_s', float('nan')):.2f} s of the rollout's is JAX tracing and "
+        "lowering the step's ~4,500 primitives, the rest XLA's CPU code generation (its HLO "
+        "passes take ~0.3 s); the older loop emitter (`jb.use_fast_compile`, below) takes ~40 % "
+        "of it away, and the command line's persistent compilation cache removes it from every "
+        "run after the first (see below).",
     ]
     lines += [
         "",
@@ -698,8 +750,8 @@ def _readme(res):
            f"{s['persistent_cache_compile_s']['first_process']:.2f} s and the next one loads it in "
            f"{s['persistent_cache_compile_s']['second_process']:.2f} s. "
            if "persistent_cache_compile_s" in s else "")
-        + 
-        f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
+        + _emitters_sentence(s, s["compile_s"], "the rollout")
+        + f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
         + ", ".join(f"{k} {v}" for k, v in s["scan_body_ops"].items() if k != "total") + ").",
         "",
         f"Flops of one period (controller + plant, XLA cost analysis): {lim['flops_per_step']:.3g}; "
@@ -738,6 +790,10 @@ def _readme(res):
         r = m.get("paired_with_forward")  # absent in a bench.json of before 2026-12-17
         spread = f" [{r['min']:.2f}-{r['max']:.2f}]" if r else ""
         lines.append(f"| {name} | {m['s']:.3g} | {m['multiple_of_forward']:.2f}{spread} | {m['compile_s']:.1f} | {_fmt(mib)} |")
+    checkpointed = g["modes"].get("reverse, checkpointed", {})
+    if checkpointed.get("default_emitters"):
+        lines += ["", _emitters_sentence(checkpointed, checkpointed["compile_s"],
+                                         "the checkpointed gradient").strip()]
     if "memory" in g:
         mm = g["memory"]
         lines += ["", f"Checkpointed reverse mode over {mm['patients']} patients x {mm['n_steps']} steps: "

@@ -192,6 +192,7 @@ def _log(message: str):
 def run(args) -> int:
     import jaxbrace as jb
 
+    jb.use_fast_compile()  # before any JAX computation; $JAXBRACE_FAST_COMPILE=off leaves XLA's default
     if args.command in STREAMED:  # join the other processes (if any) before any JAX computation
         try:
             _, n_processes = jb.init_distributed(args.coordinator, args.num_processes, args.process_id,
