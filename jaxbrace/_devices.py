@@ -49,26 +49,29 @@ def use_cpu_devices(n: int | None = None) -> int:
 # run time (2026-12-18, jaxlib 0.10.2, 2 cores, fresh processes alternately: lower + compile
 # of the 2,000-step NPIC rollout 5.3-5.6 -> 3.7-4.2 s, of its checkpointed gradient
 # 15.7-16.2 -> 11.7-13.4 s; the gradient runs 1.02-1.03x as long, the rollout and 100
-# vmapped patients within the machine's noise; results within 1e-14; `jaxbrace bench`
-# measures both). The flag is XLA's, so it is set only with the jaxlib it was measured on
-# (XLA aborts the process on an unknown flag in XLA_FLAGS).
+# vmapped patients within the machine's noise; `jaxbrace bench` measures both). Its
+# round-off differs (positions by ~1e-15 m), which the ill-conditioned results amplify (the
+# reproduction's high-K3 cells by up to 9 %, the open-loop hold by 1e-7), so the command
+# line keeps XLA's default and the committed results stay bit for bit; the test suite,
+# which compiles far more than it runs, uses the older emitter. The flag is XLA's, so it is
+# set only with the jaxlib it was measured on (XLA aborts on an unknown flag in XLA_FLAGS).
 FAST_COMPILE_FLAG = "xla_cpu_use_fusion_emitters"
-FAST_COMPILE_ENV = "JAXBRACE_FAST_COMPILE"  # "off": leave XLA's default emitters
+FAST_COMPILE_ENV = "JAXBRACE_FAST_COMPILE"  # "on": the older emitter for the command line too
 _FAST_COMPILE_JAXLIB = ((0, 10),)  # jaxlib (major, minor) versions that have the flag
 
 
 def use_fast_compile(on: bool | None = None) -> bool:
     """Make XLA compile with its older CPU loop emitter (a quarter to a third less compile
-    time here, nearly the same run time); returns whether it is in effect.
+    time here, nearly the same run time, different round-off); returns whether it is in effect.
 
-    on: None reads $JAXBRACE_FAST_COMPILE ("off" turns it off; default on). Like
-    `use_cpu_devices`, it must run before JAX starts its backend, and it leaves an
-    XLA_FLAGS that already sets the flag as it is. The command-line entry points call it.
-    One program compiles with the default emitters anyway by
+    on: None reads $JAXBRACE_FAST_COMPILE ("on", "1", "true": on; default off, as the
+    command line runs). Like `use_cpu_devices`, it must run before JAX starts its backend,
+    and it leaves an XLA_FLAGS that already sets the flag as it is. One program compiles
+    with the default emitters anyway by
     `jax.jit(f).lower(x).compile(compiler_options={"xla_cpu_use_fusion_emitters": True})`.
     """
     if on is None:
-        on = not _means_off(os.environ.get(FAST_COMPILE_ENV, "on"))
+        on = os.environ.get(FAST_COMPILE_ENV, "").strip().lower() in ("on", "1", "true", "yes")
     flags = os.environ.get("XLA_FLAGS", "")
     if FAST_COMPILE_FLAG in flags:  # the user's choice
         return f"--{FAST_COMPILE_FLAG}=false" in flags

@@ -11,9 +11,11 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 
 import jaxbrace as jb  # noqa: E402
 
+# The suite compiles far more than it runs: XLA's older CPU loop emitter (jb.use_fast_compile;
+# subprocesses inherit it through XLA_FLAGS), set before the backend starts (next call).
+jb.use_fast_compile(True)
 # Two XLA CPU devices, as the command-line jobs use (one per core on CI), so that the
 # tests run the sharded batch path; unsharded computations stay on device 0.
-jb.use_fast_compile()  # as the command line compiles; before the backend starts (next line)
 jb.use_cpu_devices(2)
 # Tests compile afresh and write nothing under ~/.cache (subprocesses inherit this);
 # tests/test_compile_cache.py turns the cache on for its own runs.

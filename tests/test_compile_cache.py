@@ -64,12 +64,12 @@ def _fast_compile_probe(**env_changes):
 
 def test_fast_compile_sets_the_flag_once_and_respects_the_user_s_choice():
     flag = f"--{jb._devices.FAST_COMPILE_FLAG}=false"
-    # default: set before the backend starts; a later call, once it runs, warns and reports it
-    # as in effect (the flag is there) without touching XLA_FLAGS again
-    assert _fast_compile_probe() == (True, True, 0, flag)
-    # $JAXBRACE_FAST_COMPILE=off: XLA's default emitters, XLA_FLAGS untouched; asking for the
+    # default (the command line): XLA's default emitters, XLA_FLAGS untouched; asking for the
     # flag once the backend runs warns and changes nothing
-    assert _fast_compile_probe(JAXBRACE_FAST_COMPILE="off") == (False, False, 1, "")
+    assert _fast_compile_probe() == (False, False, 1, "")
+    # $JAXBRACE_FAST_COMPILE=on: set before the backend starts; a later call, once it runs,
+    # reports it as in effect (the flag is there) without touching XLA_FLAGS again
+    assert _fast_compile_probe(JAXBRACE_FAST_COMPILE="on") == (True, True, 0, flag)
     # the user's own setting of the flag wins either way
     own = f"--{jb._devices.FAST_COMPILE_FLAG}=true"
-    assert _fast_compile_probe(XLA_FLAGS=own) == (False, False, 0, own)
+    assert _fast_compile_probe(XLA_FLAGS=own, JAXBRACE_FAST_COMPILE="on") == (False, False, 0, own)

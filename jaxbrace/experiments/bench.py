@@ -142,23 +142,21 @@ def _compile(jitted, *args, options=None):
     return compiled, time.perf_counter() - t
 
 
-# The compile option that undoes `jb.use_fast_compile` for one program (its docstring).
-_DEFAULT_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
-
-
-def _default_emitters(make_jitted, arg, fast_compiled, n_per_call, pairs, fast_compile):
-    """With `jb.use_fast_compile` in effect (fast_compile): the same program compiled with
-    XLA's default CPU emitters (a fresh trace, so lower + compile as the first compile), and
-    its run time against the fast-compiled one's, alternately. None when it is not in effect."""
-    if not fast_compile:
-        return None
+def _emitters(make_jitted, arg, compiled, compile_s, n_per_call, pairs, fast_compile):
+    """The same program compiled with XLA's other CPU loop emitter than this process's (the
+    older one of `jb.use_fast_compile`, or the default; a fresh trace, so lower + compile as
+    the first compile) and both run alternately: {"default": {"compile_s"}, "older":
+    {"compile_s"}, "run_time_older_over_default": per-pair ratio summary}."""
     import jax
 
-    default, compile_s = _compile(make_jitted(), arg, options=_DEFAULT_EMITTERS)
-    jax.block_until_ready(default(arg))
-    _, _, ratio = _paired(lambda: jax.block_until_ready(fast_compiled(arg)), n_per_call,
+    other, other_s = _compile(make_jitted(), arg, options={"xla_cpu_use_fusion_emitters": fast_compile})
+    jax.block_until_ready(other(arg))
+    older, default = (compiled, other) if fast_compile else (other, compiled)
+    _, _, ratio = _paired(lambda: jax.block_until_ready(older(arg)), n_per_call,
                           lambda: jax.block_until_ready(default(arg)), n_per_call, pairs)
-    return dict(compile_s=compile_s, run_time_fast_over_default=ratio)
+    seconds = dict(older=compile_s, default=other_s) if fast_compile else dict(older=other_s, default=compile_s)
+    return dict(default=dict(compile_s=seconds["default"]), older=dict(compile_s=seconds["older"]),
+                run_time_older_over_default=ratio)
 
 
 def _memory_bytes(compiled):
@@ -379,8 +377,8 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     t = time.perf_counter()
     make_roll().trace(params).lower()  # a fresh trace: JAX's share of the compile time
     res["single"]["trace_and_lower_s"] = time.perf_counter() - t
-    res["single"]["default_emitters"] = _default_emitters(make_roll, params, compiled, n1, size["pairs"],
-                                                         fast_compile)
+    res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
+                                          fast_compile)
     cold, warm = _persistent_cache_compile_s(n1)
     res["single"]["persistent_cache_compile_s"] = dict(first_process=cold, second_process=warm)
     log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
@@ -471,8 +469,8 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             second_loop_body_ops=scan_body_op_count(c.as_text(), rank=1))
         log(f"gradient {name}: {ratio['median']:.2f} x forward, compile {comp_s:.1f} s")
         if name == "reverse, checkpointed":
-            res["gradients"]["modes"][name]["default_emitters"] = _default_emitters(
-                make_checkpointed, gains0, c, 1, size["grad_pairs"], fast_compile)
+            res["gradients"]["modes"][name]["emitters"] = _emitters(
+                make_checkpointed, gains0, c, comp_s, 1, size["grad_pairs"], fast_compile)
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
@@ -665,16 +663,17 @@ def _paired_sentence(p) -> str:
             f"**{r['median']:.2f}x** (median; {r['min']:.2f}-{r['max']:.2f}x), the number the target reads. ")
 
 
-def _emitters_sentence(entry, compile_s, what) -> str:
-    """What `jb.use_fast_compile` changed for one program (README), or "" when not in effect."""
-    d = entry.get("default_emitters")
-    if not d:
+def _emitters_sentence(entry, what) -> str:
+    """What XLA's older CPU loop emitter (`jb.use_fast_compile`) changes for one program (README)."""
+    e = entry.get("emitters")
+    if not e:
         return ""
-    r = d["run_time_fast_over_default"]
-    return (f"Compiled with XLA's default CPU emitters instead (without `jb.use_fast_compile`, "
-            f"which every command line sets) {what} takes {d['compile_s']:.2f} s to lower and "
-            f"compile against {compile_s:.2f} s; the run time with the older emitter over the "
-            f"default's, alternately ({r['pairs']} pairs): {r['median']:.3f}x "
+    r = e["run_time_older_over_default"]
+    return (f"With XLA's older CPU loop emitter (`jb.use_fast_compile`, `JAXBRACE_FAST_COMPILE=on`; "
+            f"the test suite uses it, the command line does not: its round-off differs, which "
+            f"the ill-conditioned results amplify, CHANGELOG 2026-12-18) {what} takes {e['older']['compile_s']:.2f} s to lower and compile against "
+            f"{e['default']['compile_s']:.2f} s with the default; run alternately "
+            f"({r['pairs']} pairs), its run time is {r['median']:.3f}x the default's "
             f"({r['min']:.3f}-{r['max']:.3f}x). ")
 
 
@@ -735,8 +734,8 @@ def _readme(res):
         "the model (and, for the gradient, its transpose): "
         f"{s.get('trace_and_lower_s', float('nan')):.2f} s of the rollout's is JAX tracing and "
         "lowering the step's ~4,500 primitives, the rest XLA's CPU code generation (its HLO "
-        "passes take ~0.3 s); the older loop emitter (`jb.use_fast_compile`, below) takes ~40 % "
-        "of it away, and the command line's persistent compilation cache removes it from every "
+        "passes take ~0.3 s); XLA's older loop emitter takes a quarter to a third of it away "
+        "(below), and the command line's persistent compilation cache removes it from every "
         "run after the first (see below).",
     ]
     lines += [
@@ -750,7 +749,7 @@ def _readme(res):
            f"{s['persistent_cache_compile_s']['first_process']:.2f} s and the next one loads it in "
            f"{s['persistent_cache_compile_s']['second_process']:.2f} s. "
            if "persistent_cache_compile_s" in s else "")
-        + _emitters_sentence(s, s["compile_s"], "the rollout")
+        + _emitters_sentence(s, "the rollout")
         + f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
         + ", ".join(f"{k} {v}" for k, v in s["scan_body_ops"].items() if k != "total") + ").",
         "",
@@ -791,9 +790,8 @@ def _readme(res):
         spread = f" [{r['min']:.2f}-{r['max']:.2f}]" if r else ""
         lines.append(f"| {name} | {m['s']:.3g} | {m['multiple_of_forward']:.2f}{spread} | {m['compile_s']:.1f} | {_fmt(mib)} |")
     checkpointed = g["modes"].get("reverse, checkpointed", {})
-    if checkpointed.get("default_emitters"):
-        lines += ["", _emitters_sentence(checkpointed, checkpointed["compile_s"],
-                                         "the checkpointed gradient").strip()]
+    if checkpointed.get("emitters"):
+        lines += ["", _emitters_sentence(checkpointed, "the checkpointed gradient").strip()]
     if "memory" in g:
         mm = g["memory"]
         lines += ["", f"Checkpointed reverse mode over {mm['patients']} patients x {mm['n_steps']} steps: "

@@ -192,7 +192,7 @@ def _log(message: str):
 def run(args) -> int:
     import jaxbrace as jb
 
-    jb.use_fast_compile()  # before any JAX computation; $JAXBRACE_FAST_COMPILE=off leaves XLA's default
+    jb.use_fast_compile()  # off unless $JAXBRACE_FAST_COMPILE=on; before any JAX computation
     if args.command in STREAMED:  # join the other processes (if any) before any JAX computation
         try:
             _, n_processes = jb.init_distributed(args.coordinator, args.num_processes, args.process_id,
