@@ -49,7 +49,9 @@ def use_cpu_devices(n: int | None = None) -> int:
 # run time (2026-12-18, jaxlib 0.10.2, 2 cores, fresh processes alternately: lower + compile
 # of the 2,000-step NPIC rollout 5.3-5.6 -> 3.7-4.2 s, of its checkpointed gradient
 # 15.7-16.2 -> 11.7-13.4 s; the gradient runs 1.02-1.03x as long, the rollout and 100
-# vmapped patients within the machine's noise; `jaxbrace bench` measures both). Its
+# vmapped patients within the machine's noise; `jaxbrace bench` measures both, and its
+# per-pair medians put the older emitter's run time at 1.06x (rollout) and 1.08x
+# (gradient) on a loaded machine). Its
 # round-off differs (positions by ~1e-15 m), which the ill-conditioned results amplify (the
 # reproduction's high-K3 cells by up to 9 %, the open-loop hold by 1e-7), so the command
 # line keeps XLA's default and the committed results stay bit for bit; the test suite,
@@ -62,7 +64,7 @@ _FAST_COMPILE_JAXLIB = ((0, 10),)  # jaxlib (major, minor) versions that have th
 
 def use_fast_compile(on: bool | None = None) -> bool:
     """Make XLA compile with its older CPU loop emitter (a quarter to a third less compile
-    time here, nearly the same run time, different round-off); returns whether it is in effect.
+    time here, 1.0-1.08x the run time, different round-off); returns whether it is in effect.
 
     on: None reads $JAXBRACE_FAST_COMPILE ("on", "1", "true": on; default off, as the
     command line runs). Like `use_cpu_devices`, it must run before JAX starts its backend,

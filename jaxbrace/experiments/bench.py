@@ -732,9 +732,10 @@ def _readme(res):
         f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
-        f"{s.get('trace_and_lower_s', float('nan')):.2f} s of the rollout's is JAX tracing and "
-        "lowering the step's ~4,500 primitives, the rest XLA's CPU code generation (its HLO "
-        "passes take ~0.3 s); XLA's older loop emitter takes a quarter to a third of it away "
+        "JAX's tracing and lowering of the step's ~4,500 primitives is a small part (a second, "
+        f"fresh trace and lowering of the rollout: {s.get('trace_and_lower_s', float('nan')):.2f} s; "
+        "the first, with JAX's caches cold, about twice that), the rest is XLA's CPU code "
+        "generation (its HLO passes take ~0.3 s); XLA's older loop emitter takes a quarter to a third of it away "
         "(below), and the command line's persistent compilation cache removes it from every "
         "run after the first (see below).",
     ]
