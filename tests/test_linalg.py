@@ -73,15 +73,16 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     jac = jb.jacobian(brace, q)
     mass = jb.mass_matrix(brace, q) + jnp.diag(torso.mass.reshape(-1))
     f = jnp.asarray(rng.normal(size=18))
-    np.testing.assert_allclose(solve_block_lower_bidiagonal_transpose(jac, f),
+    # jitted: eagerly, every primitive of the unrolled eliminations is dispatched on its own
+    np.testing.assert_allclose(jax.jit(solve_block_lower_bidiagonal_transpose)(jac, f),
                                np.linalg.solve(np.asarray(jac).T, f), rtol=1e-11, atol=1e-12)
-    np.testing.assert_allclose(solve_block_tridiagonal_spd(mass, f), np.linalg.solve(mass, f),
+    np.testing.assert_allclose(jax.jit(solve_block_tridiagonal_spd)(mass, f), np.linalg.solve(mass, f),
                                rtol=1e-11, atol=1e-14)
     for ours, ref, a in [(solve_block_lower_bidiagonal_transpose, lambda a, b: jnp.linalg.solve(a.T, b), jac),
                          (solve_block_tridiagonal_spd, jnp.linalg.solve, mass)]:
         loss = lambda s, a, b: jnp.sum(jnp.sin(s(a, b)))  # noqa: E731
-        g_ours = jax.grad(loss, argnums=(1, 2))(ours, a, f)
-        g_ref = jax.grad(loss, argnums=(1, 2))(ref, a, f)
+        g_ours = jax.jit(jax.grad(lambda a, b: loss(ours, a, b), argnums=(0, 1)))(a, f)
+        g_ref = jax.jit(jax.grad(lambda a, b: loss(ref, a, b), argnums=(0, 1)))(a, f)
         for x, y in zip(g_ours, g_ref):
             np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-9 * np.max(np.abs(y)))
     # for reverse mode (contraction_tangents) the derivatives use the elimination's own
@@ -89,11 +90,14 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     from jaxbrace._linalg import contraction_tangents
     for solve, a in [(solve_block_lower_bidiagonal_transpose, jac), (solve_block_tridiagonal_spd, mass)]:
         loss = lambda a, b: jnp.sum(jnp.sin(solve(a, b)) * jnp.cos(a).sum())  # noqa: E731
-        # a new lambda per jit: a jitted function's trace is cached across the context switch
-        plain = [jax.jit(lambda a, b: solve(a, b))(a, f), *jax.grad(loss, argnums=(0, 1))(a, f), *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
+
+        def evaluate():  # new functions per call: a jitted function's trace is cached across the context switch
+            return [jax.jit(lambda a, b: solve(a, b))(a, f), *jax.jit(jax.grad(loss, argnums=(0, 1)))(a, f),
+                    *jax.jit(jax.jacfwd(loss, argnums=(0, 1)))(a, f)]
+
+        plain = evaluate()
         with contraction_tangents():
-            factored = [jax.jit(lambda a, b: solve(a, b))(a, f), *jax.grad(loss, argnums=(0, 1))(a, f),
-                        *jax.jacfwd(loss, argnums=(0, 1))(a, f)]
+            factored = evaluate()
         assert np.array_equal(factored[0], plain[0])
         for x, y in zip(factored[1:], plain[1:]):
             np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-13 * np.max(np.abs(y)))
