@@ -25,6 +25,11 @@ WINDOW_EVERY_STEPS = 50
 LONG_HORIZON_STEPS = 10000  # 10 s at dt = 1 ms: long enough for the window mean to near its limit
 HIGH_K3_VALUES = (1.0, 1.25, 1.5)  # the tuning grid's (results/tuning, landscape pairs) K3 >= 1
 PARTNER_VALUES = (0.5, 0.75, 1.0, 1.25, 1.5)  # K1 or K2 >= 0.5, the other gain 0
+# The high-K3 grid is run a second time with every gain scaled by (1 + this): a change of
+# the order of round-off, so the relative change it makes in a row's numbers, over this,
+# says how far round-off (another machine, XLA version or fusion) moves that row.
+ROUNDOFF_PROBE = 1e-12
+ROUNDOFF_SENSITIVE = 1e6  # amplification above which a row's digits past the 6th are noise
 BOOTSTRAP_NOISE_N = 2.0  # x-force noise (N) when the sensors config has none
 BOOTSTRAP_RECORDS = 1000
 BOOTSTRAP_SEED = 0
@@ -126,15 +131,10 @@ def _batched(params, n):
     return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), params)
 
 
-def run_high_k3_gains(params, scenario, reference, grid=None):
-    """One vmapped batch of NPIC runs on the gain grid; rows of means over the rings.
-
-    reference: PIC's Metrics on the same scenario (its peak pressure and actuator force).
-    """
-    grid = high_k3_grid() if grid is None else grid
-    g = np.asarray(grid, dtype=np.float64)
-    n = len(g)
-    batch = _batched(params, n)
+def _high_k3_rows(params, scenario, grid, scale=1.0):
+    """Rows of `run_high_k3_gains` (means over the rings) for the gains grid * scale."""
+    g = np.asarray(grid, dtype=np.float64) * scale
+    batch = _batched(params, len(g))
     ctrl = batch.controller._replace(k1=jnp.repeat(g[:, 0:1], 3, 1), k2=jnp.repeat(g[:, 1:2], 3, 1),
                                      k3=jnp.repeat(g[:, 2:3], 3, 1))
     batch = batch._replace(controller=ctrl)
@@ -159,10 +159,40 @@ def run_high_k3_gains(params, scenario, reference, grid=None):
             peak_force_n=float(m.peak_force[i].max()), peak_pressure_kpa=float(m.peak_pressure_kpa[i].max()),
             peak_actuator_force_n=float(m.peak_actuator_force[i]),
         ))
+    return rows
+
+
+def _roundoff_amplification(row, probed) -> float:
+    """max over a row's numbers of |relative change| / ROUNDOFF_PROBE between the run and
+    its probe (1 / ROUNDOFF_PROBE, a change of 100 %, when the status changed)."""
+    if row["status"] != probed["status"]:
+        return 1.0 / ROUNDOFF_PROBE
+    worst = 0.0
+    for key, value in row.items():
+        if key in ("k1", "k2", "k3", "status"):
+            continue
+        scale = max(abs(value), abs(probed[key]))
+        if scale > 0 and np.isfinite(scale):
+            worst = max(worst, abs(value - probed[key]) / scale)
+    return worst / ROUNDOFF_PROBE
+
+
+def run_high_k3_gains(params, scenario, reference, grid=None):
+    """One vmapped batch of NPIC runs on the gain grid; rows of means over the rings, each
+    with its `roundoff_amplification` (a second batch with the gains scaled by
+    1 + ROUNDOFF_PROBE: how far a round-off-sized change moves the row).
+
+    reference: PIC's Metrics on the same scenario (its peak pressure and actuator force).
+    """
+    grid = high_k3_grid() if grid is None else grid
+    rows = _high_k3_rows(params, scenario, grid)
+    for row, probed in zip(rows, _high_k3_rows(params, scenario, grid, 1.0 + ROUNDOFF_PROBE)):
+        row["roundoff_amplification"] = _roundoff_amplification(row, probed)
     ref = dict(pic_peak_pressure_kpa=float(np.max(reference.peak_pressure_kpa)),
                pic_peak_actuator_force_n=float(reference.peak_actuator_force),
                pic_position_mpe=float(np.mean(reference.position_mpe)))
     summary = dict(rows=rows, k3_values=list(HIGH_K3_VALUES), partner_values=list(PARTNER_VALUES),
+                   roundoff_probe=ROUNDOFF_PROBE, roundoff_sensitive=ROUNDOFF_SENSITIVE,
                    desired_stiffness=float(np.mean(params.controller.desired_stiffness)), reference=ref)
     return summary
 

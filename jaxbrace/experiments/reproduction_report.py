@@ -89,6 +89,16 @@ def _high_k3_section(summary):
                           r["damping_mpe"], r["stiffness_mpe"], r["stiffness_final_n_per_m"],
                           r["force_over_error_n_per_m"], r["peak_pressure_kpa"], r["peak_actuator_force_n"]]
                          for r in sorted(good, key=lambda r: r["position_mpe"])]))
+    if "roundoff_probe" in hk:  # absent in a summary of before 2026-12-18
+        amp = [r["roundoff_amplification"] for r in rows]
+        sensitive = [r for r in rows if r["roundoff_amplification"] > hk["roundoff_sensitive"]]
+        lines += ["", f"Round-off: rerun with every gain scaled by 1 + {hk['roundoff_probe']:.0e}, a row's "
+                  f"numbers change by {V.span(amp, 2)} times that (`roundoff_amplification` in the CSV). "
+                  f"{len(sensitive)} of the {len(rows)} rows amplify it more than {hk['roundoff_sensitive']:.0e} times "
+                  f"({sum(r in good for r in sensitive)} of the {len(good)} in the table), so a round-off of 1e-15, "
+                  "which another machine, XLA version or fusion brings, moves them by up to "
+                  f"{max(amp) * 1e-15:.0e} relative (beyond the 1e-9 a rerun is held to): compare those rows "
+                  "across such changes by their status and leading digits; the others are smooth in the gains."]
     if good:
         lines += ["", f"The cost: the stiffness estimate ends at {V.span([r['stiffness_final_n_per_m'] for r in good], 2)} "
                   f"N/m against K_d = {V.fmt(hk['desired_stiffness'])} N/m (errors "
