@@ -66,14 +66,14 @@ def use_fast_compile(on: bool | None = None) -> bool:
     """Make XLA compile with its older CPU loop emitter (a quarter to a third less compile
     time here, 1.0-1.08x the run time, different round-off); returns whether it is in effect.
 
-    on: None reads $JAXBRACE_FAST_COMPILE ("on", "1", "true": on; default off, as the
-    command line runs). Like `use_cpu_devices`, it must run before JAX starts its backend,
+    on: None reads $JAXBRACE_FAST_COMPILE (unset or "off", "0", "none": off, as the
+    command line runs; any other value, e.g. "on": on). Like `use_cpu_devices`, it must run before JAX starts its backend,
     and it leaves an XLA_FLAGS that already sets the flag as it is. One program compiles
     with the default emitters anyway by
     `jax.jit(f).lower(x).compile(compiler_options={"xla_cpu_use_fusion_emitters": True})`.
     """
     if on is None:
-        on = os.environ.get(FAST_COMPILE_ENV, "").strip().lower() in ("on", "1", "true", "yes")
+        on = not _means_off(os.environ.get(FAST_COMPILE_ENV, "off"))
     flags = os.environ.get("XLA_FLAGS", "")
     if FAST_COMPILE_FLAG in flags:  # the user's choice
         return f"--{FAST_COMPILE_FLAG}=false" in flags

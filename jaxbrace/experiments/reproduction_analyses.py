@@ -131,19 +131,14 @@ def _batched(params, n):
     return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n,) + jnp.shape(a)), params)
 
 
-def _high_k3_rows(params, scenario, grid, scale=1.0):
-    """Rows of `run_high_k3_gains` (means over the rings) for the gains grid * scale."""
+def _high_k3_rows(run_batch, params, grid, scale=1.0):
+    """Rows of `run_high_k3_gains` (means over the rings) for the gains grid * scale;
+    run_batch: the jitted, vmapped rollout (compiled once for both calls)."""
     g = np.asarray(grid, dtype=np.float64) * scale
     batch = _batched(params, len(g))
     ctrl = batch.controller._replace(k1=jnp.repeat(g[:, 0:1], 3, 1), k2=jnp.repeat(g[:, 1:2], 3, 1),
                                      k3=jnp.repeat(g[:, 2:3], 3, 1))
-    batch = batch._replace(controller=ctrl)
-
-    def one(p):
-        traj, m = simulate(p, scenario)
-        return m, traj.x[-1], traj.x_desired[-1], traj.force[-1]
-
-    m, x_end, xd_end, f_end = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(batch))
+    m, x_end, xd_end, f_end = jax.tree.map(np.asarray, run_batch(batch._replace(controller=ctrl)))
     rows = []
     for i, (k1, k2, k3) in enumerate(grid):
         err = np.abs(xd_end[i] - x_end[i])
@@ -185,8 +180,14 @@ def run_high_k3_gains(params, scenario, reference, grid=None):
     reference: PIC's Metrics on the same scenario (its peak pressure and actuator force).
     """
     grid = high_k3_grid() if grid is None else grid
-    rows = _high_k3_rows(params, scenario, grid)
-    for row, probed in zip(rows, _high_k3_rows(params, scenario, grid, 1.0 + ROUNDOFF_PROBE)):
+
+    def one(p):
+        traj, m = simulate(p, scenario)
+        return m, traj.x[-1], traj.x_desired[-1], traj.force[-1]
+
+    run_batch = jax.jit(jax.vmap(one))
+    rows = _high_k3_rows(run_batch, params, grid)
+    for row, probed in zip(rows, _high_k3_rows(run_batch, params, grid, 1.0 + ROUNDOFF_PROBE)):
         row["roundoff_amplification"] = _roundoff_amplification(row, probed)
     ref = dict(pic_peak_pressure_kpa=float(np.max(reference.peak_pressure_kpa)),
                pic_peak_actuator_force_n=float(reference.peak_actuator_force),
