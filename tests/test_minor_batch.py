@@ -1,0 +1,77 @@
+"""`jb.vmap_minor` computes what `jax.vmap` computes (the batch as the minor axis inside)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from jaxbrace._dynamics import brace_terms
+
+
+def _close(a, b, rtol=1e-12, atol=1e-14):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert x.shape == y.shape and x.dtype == y.dtype
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=rtol, atol=atol)
+
+
+@pytest.fixture(scope="module")
+def params():
+    return jb.load_params()
+
+
+def test_brace_terms_agree_with_vmap(params):
+    rng = np.random.default_rng(0)
+    q = jnp.asarray(params.reference.initial_offset) + 0.01 * rng.normal(size=(5, 18))
+    qd = 0.1 * rng.normal(size=(5, 18))
+
+    def terms(q, qd):
+        return brace_terms(params.brace, q, qd)
+
+    _close(jax.jit(jb.vmap_minor(terms))(q, qd), jax.vmap(terms)(q, qd))
+
+
+def test_the_closed_loop_rollout_agrees_with_vmap(params):
+    """Every record and metric, over torsos that differ per patient; statuses identical."""
+    sc = jb.load_scenario(controller="npic")._replace(n_steps=300)
+    torsos = params.torso._replace(stiffness=params.torso.stiffness[None] * jnp.array([0.7, 1.0, 1.4])[:, None, None])
+
+    def rollout(torso):
+        return jb.simulate(params._replace(torso=torso), sc)
+
+    axes = (jax.tree.map(lambda _: None, torsos)._replace(stiffness=0),)  # only the stiffness differs
+    (traj_m, met_m) = jax.jit(jb.vmap_minor(rollout, in_axes=axes))(torsos)
+    (traj_v, met_v) = jax.jit(jax.vmap(rollout, in_axes=axes))(torsos)
+    np.testing.assert_array_equal(np.asarray(traj_m.status), np.asarray(traj_v.status))
+    np.testing.assert_array_equal(np.asarray(traj_m.flags), np.asarray(traj_v.flags))
+    _close((traj_m, met_m), (traj_v, met_v), rtol=1e-10, atol=1e-13)
+
+
+def test_fallback_primitives_shared_inputs_and_in_axes_pytrees():
+    """gather, scatter, while, cond, cumsum and sort go through jax.vmap's own rules;
+    unbatched leaves (None in in_axes) stay shared."""
+    def fn(x, shared):
+        idx = jnp.argsort(x["a"])
+        y = x["a"][idx] * shared[0] + jnp.cumsum(x["b"])
+        y = y.at[1].set(x["b"][0])
+        n = jax.lax.while_loop(lambda c: c[0] < 3, lambda c: (c[0] + 1, c[1] * 1.5), (0, y))[1]
+        return jax.lax.cond(x["b"][0] > 0, lambda v: v + 1.0, lambda v: v - 1.0, n), jnp.sum(shared)
+
+    rng = np.random.default_rng(1)
+    x = {"a": jnp.asarray(rng.normal(size=(4, 6))), "b": jnp.asarray(rng.normal(size=(4, 6)))}
+    shared = jnp.asarray(rng.normal(size=(6,)))
+    _close(jb.vmap_minor(fn, in_axes=(0, None))(x, shared), jax.vmap(fn, in_axes=(0, None))(x, shared))
+    _close(jb.vmap_minor(fn, in_axes=({"a": 0, "b": 0}, None))(x, shared),
+           jax.vmap(fn, in_axes=({"a": 0, "b": 0}, None))(x, shared))
+
+
+@pytest.mark.parametrize("args, in_axes, message", [
+    ((jnp.ones((3, 2)), jnp.ones((4, 2))), 0, "one common leading size"),
+    ((jnp.ones(3), jnp.ones(3)), None, "no batched input"),
+    ((jnp.float64(1.0),), 0, "is a scalar"),
+    ((jnp.ones((3, 2)),), (0, 0), "2 entries for 1 arguments"),
+    ((jnp.ones((3, 2)),), 1, "0 or None"),
+])
+def test_bad_batches_fail_with_a_clear_message(args, in_axes, message):
+    with pytest.raises(ValueError, match=message):
+        jb.vmap_minor(lambda *a: sum(jnp.sum(v) for v in a), in_axes=in_axes)(*args)
