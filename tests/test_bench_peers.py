@@ -29,28 +29,27 @@ def test_numpy_peer_rejects_what_it_does_not_model():
         numpy_loop.pack(params, sc._replace(integrator="rk4"))
 
 
-def test_paired_ratio_is_the_median_of_per_pair_ratios():
+def test_paired_ratio_is_the_median_of_per_pair_ratios(monkeypatch):
     """The bench's ratio targets divide runs made side by side (one pair at a time), so a
-    load that slows both runs of a pair leaves their ratio alone."""
+    load that slows both runs of a pair leaves their ratio alone. A fake clock that only
+    the runs advance: a real busy-wait flaked on a loaded host (a preempted run)."""
     from jaxbrace.experiments import bench
 
-    calls = []
+    clock, calls = [0.0], []
+    monkeypatch.setattr(bench.time, "perf_counter", lambda: clock[0])
 
     def make(cost):
         def fn():
             calls.append(cost)
-            slow = 3.0 if len(calls) in (3, 4) else 1.0  # the second pair under load
-            deadline = bench.time.perf_counter() + cost * slow
-            while bench.time.perf_counter() < deadline:
-                pass
+            clock[0] += cost * (3.0 if len(calls) in (3, 4) else 1.0)  # the second pair under load
         return fn
 
     ours, theirs, ratio = bench._paired(make(0.02), 2, make(0.01), 1, pairs=3)
     assert calls == [0.02, 0.01] * 3  # alternating
     assert len(ours) == len(theirs) == 3 and ratio["pairs"] == 3
     assert max(ours) > 2 * min(ours)  # the loaded pair shows in the times ...
-    assert ratio["median"] == pytest.approx(1.0, rel=0.15)  # ... not in the ratio (0.02/2 / 0.01)
-    assert ratio["min"] <= ratio["median"] <= ratio["max"]
+    assert ratio["median"] == pytest.approx(1.0, rel=1e-9)  # ... not in the ratio (0.02/2 / 0.01)
+    assert ratio["min"] == pytest.approx(1.0, rel=1e-9) and ratio["max"] == pytest.approx(1.0, rel=1e-9)
 
 
 def test_scan_body_op_count_reads_both_loops_of_a_checkpointed_gradient():
