@@ -23,8 +23,9 @@ What it measured, 2026-12-18 (AMD EPYC, 2 cores, a noisy host: read the per-pair
   ~5.7 us per patient-step against vmap's best ~7.5-8, i.e. ~0.75x MuJoCo C's Euler step
   where the benchmark has 1.01x: a third of the way to issue 11's 0.5x. Position errors
   agree with vmap's to 7e-16 relative (not bit-identical: sums fuse in another order).
-  In the library as `jb.vmap_minor` since; the batched jobs (bench, Monte Carlo, tuning)
-  still use jax.vmap: moving them moves their round-off and needs their results rerun.
+  In the library as `jb.vmap_minor` since, and `jaxbrace bench` runs each batch with both;
+  the command line's Monte Carlo and tuning jobs still use jax.vmap (moving them moves
+  their round-off, so their results need rerunning).
 Also measured (same day, scratch): XLA's YNNPACK fusions off
 (`--xla_cpu_experimental_ynn_fusion_type=`, an empty list) for the plain vmapped
 rollout: 0.88-0.90x at 500-1000 patients per call, 1.03-1.11x at 200 (the best chunk);

@@ -52,6 +52,7 @@ MEMORY_CHECK = (16, 3_000)  # patients, steps of the reverse-mode memory target 
 # Patients per device per compiled call. 2026-12-17 (2 cores, 2 devices, 1,000 patients x 400
 # steps): 50 -> 8.6, 100 -> 7.3, 250 -> 8.8, 500 -> 10.9 us per patient-step.
 CHUNK_PER_DEVICE = 100
+BATCHINGS = ("vmap", "vmap_minor")  # jax.vmap, jb.vmap_minor: each batch runs with both
 
 
 def _wall(fn):
@@ -401,10 +402,12 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     def metrics_of(torsos, sc):
         return jb.simulate(params._replace(torso=torsos), sc)[1].position_mpe
 
-    for n_pat, n_steps in batches:
+    # each batch twice: jax.vmap (the batch the leading axis) and jb.vmap_minor (the last)
+    for (n_pat, n_steps), batching in [(b, m) for b in batches for m in BATCHINGS]:
         sc = sc0._replace(n_steps=n_steps)
         chunk = min(n_pat // n_devices, CHUNK_PER_DEVICE) * n_devices
-        fn = jax.jit(jax.vmap(lambda t: metrics_of(t, sc)))
+        vectorise = jb.vmap_minor if batching == "vmap_minor" else jax.vmap
+        fn = jax.jit(vectorise(lambda t: metrics_of(t, sc)))
         torsos = _patients(base.torso, n_pat)
         chunks = [jax.tree.map(lambda a: a[i:i + chunk], torsos) for i in range(0, n_pat, chunk)]
         chunks = [jb.shard_batch(c) for c in chunks if jax.tree.leaves(c)[0].shape[0] == chunk]
@@ -419,13 +422,13 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         walls, ratio = _bracketed(run_all, done * n_steps, mujoco_euler, nm,
                                   repeats=1 if n_pat * n_steps > 2e6 else 3)
         wall = float(np.median(walls))
-        entry = dict(patients=done, n_steps=n_steps, chunk=chunk, compile_s=comp_s, wall_s=wall,
-                     patient_steps_per_s=done * n_steps / wall,
+        entry = dict(patients=done, n_steps=n_steps, chunk=chunk, batching=batching, compile_s=comp_s,
+                     wall_s=wall, patient_steps_per_s=done * n_steps / wall,
                      us_per_patient_step=1e6 * wall / (done * n_steps),
                      ratio_to_adjacent_mujoco_euler=ratio,
                      xla_bytes_per_call=_memory_bytes(compiled))
         res["batched"].append(entry)
-        log(f"batched {done} x {n_steps}: {entry['patient_steps_per_s']:.0f} patient-steps/s, "
+        log(f"batched {done} x {n_steps} ({batching}): {entry['patient_steps_per_s']:.0f} patient-steps/s, "
             f"{entry['us_per_patient_step']:.2f} us per patient-step, wall {wall:.1f} s")
     best = max(res["batched"], key=lambda e: e["patient_steps_per_s"])
     res["limit"]["batched_fraction_of_core_peak"] = (
@@ -578,12 +581,13 @@ def _targets(res):
     add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
     nb = peers["numba"].get("us_per_step")
     add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
-    b1000 = [b for b in res["batched"] if b["patients"] == 1000]
-    if b1000:
-        add("batched (1000, all cores) wall per patient-step / MuJoCo C Euler step",
+    b1000 = sorted((b for b in res["batched"] if b["patients"] == 1000), key=lambda b: b["wall_s"])
+    if b1000:  # the faster of jax.vmap and jb.vmap_minor (a bench.json of before 2026-12-18 has one)
+        how = f" ({b1000[0]['batching']})" if "batching" in b1000[0] else ""
+        add(f"batched (1000, all cores{how}) wall per patient-step / MuJoCo C Euler step",
             b1000[0]["ratio_to_adjacent_mujoco_euler"]["median"], 0.5, "<=", "x")
         if b1000[0]["n_steps"] == 4000:
-            add("Monte Carlo 1000 x 4000 wall", b1000[0]["wall_s"], 12.0, "<=", "s")
+            add(f"Monte Carlo 1000 x 4000 wall{how}", b1000[0]["wall_s"], 12.0, "<=", "s")
     g = res["gradients"]["modes"]
     add("reverse-mode gradient (checkpointed) / forward rollout",
         g["reverse, checkpointed"]["multiple_of_forward"], 3.0, "<=", "x")
@@ -606,7 +610,7 @@ def _plot(res, path):
 
     rows = [("JAX single rollout", res["single"]["us_per_step"])]
     for b in res["batched"]:
-        rows.append((f"JAX batched {b['patients']} (per patient)", b["us_per_patient_step"]))
+        rows.append((f"JAX batched {b['patients']} {b.get('batching', 'vmap')} (per patient)", b["us_per_patient_step"]))
     for name, p in res["peers"].items():
         v = p.get("us_per_step", p.get("us_per_patient_step"))
         if v is not None:
@@ -677,6 +681,17 @@ def _emitters_sentence(entry, what) -> str:
             f"({r['min']:.3f}-{r['max']:.3f}x). ")
 
 
+def _minor_sentence(res) -> str:
+    """How jb.vmap_minor's batches compare with jax.vmap's in this run (README)."""
+    walls = {(b["patients"], b["n_steps"], b.get("batching", "vmap")): b["wall_s"] for b in res["batched"]}
+    pairs = [(p, walls[(p, n, "vmap_minor")] / walls[(p, n, "vmap")])
+             for (p, n, how) in walls if how == "vmap" and (p, n, "vmap_minor") in walls]
+    if not pairs:
+        return "not run here (`python benchmarks/minor_vmap_probe.py` compares them)"
+    each = ", ".join(f"{r:.2f}x ({p} patients)" for p, r in pairs)
+    return f"its batches below take {each} of `jax.vmap`'s wall time"
+
+
 def _readme(res):
     s, lim, g = res["single"], res["limit"], res["gradients"]
     lines = [
@@ -729,12 +744,9 @@ def _readme(res):
         "of a batched step, the two block eliminations about 25 %; "
         "`python benchmarks/batch_minor_probe.py` times the hottest kernel written with the "
         "batch as the last axis; `jb.vmap_minor` runs the whole step that way, by evaluating its "
-        "jaxpr with a trailing batch axis: 0.70-0.75x `jax.vmap`'s wall time at 100-1000 patients, "
-        "~5.7 us per patient-step at this benchmark's chunk, i.e. ~0.75x MuJoCo's step of this run "
-        "but not measured beside it (`python benchmarks/minor_vmap_probe.py`; not yet used by the "
-        "batched rows below): a third of the way to the target; the "
-        "mass-matrix blocks' per-leg intermediates stay materialised in memory; "
-        "the layout alone does not reach it). Reverse mode adds a backward step: checkpointed, the "
+        f"jaxpr with a trailing batch axis: {_minor_sentence(res)}; the "
+        "mass-matrix blocks' per-leg intermediates stay materialised in memory, so "
+        "the layout alone does not reach the target). Reverse mode adds a backward step: checkpointed, the "
         f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
@@ -770,15 +782,17 @@ def _readme(res):
         "## Batches of patients (all cores)",
         "",
         "Each timed batch run sits between two runs of MuJoCo's open loop; the ratio divides "
-        "its wall time per patient-step by their mean (median over the timed runs; range in brackets).",
+        "its wall time per patient-step by their mean (median over the timed runs; range in brackets). "
+        "Each batch runs twice: `jax.vmap` (the batch the leading axis of every array) and "
+        "`jb.vmap_minor` (the same values, the batch the last axis inside); the targets read the faster.",
         "",
-        "| patients | steps | patient-steps/s | us per patient-step | x MuJoCo C Euler step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
-        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        "| patients | steps | batching | patient-steps/s | us per patient-step | x MuJoCo C Euler step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for b in res["batched"]:
         mib = None if b["xla_bytes_per_call"] is None else b["xla_bytes_per_call"] / 2**20
         r = b["ratio_to_adjacent_mujoco_euler"]
-        lines.append(f"| {b['patients']} | {b['n_steps']} | {b['patient_steps_per_s']:.0f} | "
+        lines.append(f"| {b['patients']} | {b['n_steps']} | {b.get('batching', 'vmap')} | {b['patient_steps_per_s']:.0f} | "
                      f"{b['us_per_patient_step']:.3g} | {r['median']:.3g} [{r['min']:.3g}-{r['max']:.3g}] | "
                      f"{b['wall_s']:.2f} | {b['compile_s']:.1f} | {_fmt(mib)} |")
     lines += [
