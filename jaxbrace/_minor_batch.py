@@ -69,6 +69,11 @@ def _sample_shape(x, batched: bool):
     return shape[:-1] if batched else shape
 
 
+def _all_batched(vals, flags, size):
+    """Every value with the batch as its last axis (unbatched ones broadcast)."""
+    return [_broadcast_to_batch(v, f, _sample_shape(v, f), size) for v, f in zip(vals, flags)]
+
+
 def _elementwise(prim, vals, flags, params, size):
     core = np.broadcast_shapes(*(_sample_shape(v, f) for v, f in zip(vals, flags)))
     vals = [_broadcast_to_batch(v, f, core, size) for v, f in zip(vals, flags)]
@@ -137,7 +142,7 @@ def _linear_solve(vals, flags, params, size):
     args = list(vals[start:stop]) + list(vals[n_consts:])
     arg_flags = list(flags[start:stop]) + list(flags[n_consts:])
     outs, out_flags = _eval(jaxprs.solve.jaxpr, jaxprs.solve.consts, args, arg_flags, size)
-    return [_broadcast_to_batch(o, f, _sample_shape(o, f), size) for o, f in zip(outs, out_flags)]
+    return _all_batched(outs, out_flags, size)
 
 
 def _joined(name, vals, flags, params, size):
@@ -150,7 +155,7 @@ def _joined(name, vals, flags, params, size):
                for v, f in zip(vals, flags)]
         axis = params["axis"]
     else:
-        ops = [_broadcast_to_batch(v, f, _sample_shape(v, f), size) for v, f in zip(vals, flags)]
+        ops = _all_batched(vals, flags, size)
         axis = params["dimension"]
     shape = list(ops[0].shape)
     shape[axis] = sum(op.shape[axis] for op in ops)
@@ -198,8 +203,7 @@ def _rule(prim, vals, flags, params, size):
     if name in ("concatenate", "stack"):
         return _joined(name, vals, flags, params, size)
     if name == "optimization_barrier":
-        return prim.bind(*[_broadcast_to_batch(v, f, _sample_shape(v, f), size) for v, f in zip(vals, flags)],
-                         **params)
+        return prim.bind(*_all_batched(vals, flags, size), **params)
     return _fallback(prim, vals, flags, params, size)
 
 
@@ -207,14 +211,13 @@ def _scan(vals, flags, params, size):
     n_consts, n_carry = params["num_consts"], params["num_carry"]
     body = params["jaxpr"]
     consts, flags_c = vals[:n_consts], flags[:n_consts]
-    carry0 = [_broadcast_to_batch(v, f, _sample_shape(v, f), size)
-              for v, f in zip(vals[n_consts:n_consts + n_carry], flags[n_consts:n_consts + n_carry])]
+    carry0 = _all_batched(vals[n_consts:n_consts + n_carry], flags[n_consts:n_consts + n_carry], size)
     xs, flags_x = vals[n_consts + n_carry:], flags[n_consts + n_carry:]
 
     def step(carry, x):
         outs, out_flags = _eval(body.jaxpr, body.consts, list(consts) + list(carry) + list(x),
                                 list(flags_c) + [True] * n_carry + list(flags_x), size)
-        outs = [_broadcast_to_batch(o, f, _sample_shape(o, f), size) for o, f in zip(outs, out_flags)]
+        outs = _all_batched(outs, out_flags, size)
         return outs[:n_carry], outs[n_carry:]
 
     carry, ys = lax.scan(step, carry0, xs, length=params["length"], reverse=params["reverse"],
@@ -302,8 +305,7 @@ def vmap_minor(fn, in_axes=0):
                                            return_shape=True)(*samples)
         minor = [jnp.moveaxis(jnp.asarray(x), 0, -1) if a == 0 else x for x, a in zip(leaves, leaf_axes)]
         outs, flags = _eval(closed.jaxpr, closed.consts, minor, [a == 0 for a in leaf_axes], size)
-        outs = [jnp.moveaxis(_broadcast_to_batch(o, f, _sample_shape(o, f), size), -1, 0)
-                for o, f in zip(outs, flags)]
+        outs = [jnp.moveaxis(o, -1, 0) for o in _all_batched(outs, flags, size)]
         return jax.tree.unflatten(jax.tree.structure(out_shape), outs)
 
     return batched
