@@ -24,10 +24,9 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._kinematics import leg_geometry, ring_poses
-from ._linalg import mm, mv, small_product
+from ._linalg import mm, mv, reverse_mode_variant, with_cotangents
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -236,13 +235,14 @@ def _cross_unrolled(a, b):
     )
 
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
-
-# a x b; in contraction_tangents(), derivatives as contractions with the Levi-Civita symbol.
-_cross = small_product(
-    _cross_unrolled, lambda a, b: jnp.einsum("ijk,...j,...k->...i", _LEVI_CIVITA, a, b))
+# a x b; in contraction_tangents() (reverse mode), with its cotangents as cross products:
+# d/da <a x b, c> = b x c, d/db <a x b, c> = c x a. On the 2000-step NPIC gradient (remat,
+# 2 cores, alternating in one process, 15 pairs) the backward step 382 -> 314 XLA operations
+# (dots 59 -> 21), the gradient 0.81x the time (3.8 -> 3.1 forward rollouts; vmapped over 16
+# patients 0.91x), bit for bit the same gradient. (As a multiply-and-sum with skew(b)
+# instead: 0.97x; `mv` in the same custom-cotangent form: 1.07x.)
+_cross = reverse_mode_variant(_cross_unrolled, with_cotangents(
+    _cross_unrolled, lambda b, ct: _cross_unrolled(b, ct), lambda a, ct: _cross_unrolled(ct, a)))
 
 
 def _leg_weights(brace: Brace, inv_length):

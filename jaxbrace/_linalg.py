@@ -154,6 +154,37 @@ def with_dot_tangent(unrolled, contraction):
     return product
 
 
+def _sum_to_shape(g, shape):
+    """g summed over the axes that broadcasting added to an operand of `shape`."""
+    lead = g.ndim - len(shape)
+    g = jnp.sum(g, axis=tuple(range(lead))) if lead else g
+    grown = tuple(i for i, (n, m) in enumerate(zip(g.shape, shape)) if m == 1 and n != 1)
+    return jnp.sum(g, axis=grown, keepdims=True) if grown else g
+
+
+def with_cotangents(product, cotangent_a, cotangent_b):
+    """The bilinear, broadcasting `product(a, b)` with its reverse-mode cotangents written
+    out: `cotangent_a(b, ct)` and `cotangent_b(a, ct)` (each in the broadcast shape, summed
+    back to its operand's here). For a product whose transposed contraction XLA CPU would
+    run as tiny library dots (the cross product's Levi-Civita form: 39 of the 59 dots of the
+    NPIC gradient's backward step). A `jax.custom_vjp`: forward mode through it raises
+    JAX's "can't apply forward-mode autodiff (jvp) to a custom_vjp function", so it is
+    used only inside `contraction_tangents()`, which is for reverse mode.
+    """
+    fn = jax.custom_vjp(product)
+
+    def forward(a, b):
+        return product(a, b), (a, b)
+
+    def backward(operands, ct):
+        a, b = operands
+        return (_sum_to_shape(cotangent_a(b, ct), jnp.shape(a)),
+                _sum_to_shape(cotangent_b(a, ct), jnp.shape(b)))
+
+    fn.defvjp(forward, backward)
+    return fn
+
+
 def _mv_unrolled(a, x):
     out = a[..., 0] * x[..., None, 0]
     for j in range(1, a.shape[-1]):
@@ -177,10 +208,11 @@ _CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=F
 
 @contextlib.contextmanager
 def contraction_tangents():
-    """Within this block, `mv`, `mm` and the dynamics' cross product are traced with
-    contraction derivatives (`with_dot_tangent`) and the brace's two structured solves
-    with derivatives by their own factors (`_factor_tangent_solve`), each through
-    `reverse_mode_variant`: for code that will be differentiated in reverse mode. The
+    """Within this block, `mv` and `mm` are traced with contraction derivatives
+    (`with_dot_tangent`), the dynamics' cross product with its cotangents written out
+    (`with_cotangents`: forward mode through it raises) and the brace's two structured
+    solves with derivatives by their own factors (`_factor_tangent_solve`), each through
+    `reverse_mode_variant`: for code that will be differentiated in reverse mode only. The
     choice is made when a function is traced; evaluating is unchanged, bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
     wraps its step when `Scenario.remat` is set."""
     token = _CONTRACTION_TANGENTS.set(True)

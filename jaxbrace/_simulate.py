@@ -103,9 +103,10 @@ class Scenario(NamedTuple):
     integrator: str = "semi_implicit_euler"
     acceleration_source: str = "model"
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
-    remat: bool = False  # for reverse mode: jax.checkpoint each period, keeping the carry
+    remat: bool = False  # for reverse mode only: jax.checkpoint each period, keeping the carry
     # and the two linear solves' results and factors per step (~4 kB), with contraction
-    # derivatives of the small products and the solves (`contraction_tangents`)
+    # derivatives of the small products and the solves (`contraction_tangents`; forward
+    # mode through it raises a TypeError: use remat=False for jvp / jacfwd)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
 
 

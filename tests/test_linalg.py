@@ -109,14 +109,17 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
 
 def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):
     """Inside contraction_tangents() the small products (mv, mm, the dynamics' cross
-    product) are differentiated through contractions: same values bit for bit, the same
-    derivatives to round-off in reverse and forward mode, with either operand held fixed."""
+    product) are differentiated through contractions or written-out cotangents: same values
+    bit for bit, the same derivatives to round-off in reverse mode, with either operand held
+    fixed, and in forward mode for mv and mm; forward mode through the cross product's
+    custom cotangents raises instead of computing anything."""
     from jaxbrace._dynamics import _cross
     from jaxbrace._linalg import contraction_tangents, mm, mv
 
     cases = [(mv, rng.normal(size=(4, 6, 6)), rng.normal(size=(4, 6))),
              (mm, rng.normal(size=(2, 3, 3)), rng.normal(size=(2, 3, 5))),
-             (_cross, rng.normal(size=(3, 1, 3)), rng.normal(size=(3, 6, 3)))]  # broadcasting
+             (_cross, rng.normal(size=(3, 1, 3)), rng.normal(size=(3, 6, 3))),  # broadcasting
+             (_cross, rng.normal(size=(6, 3)), rng.normal(size=(2, 1, 3)))]
     for product, a, b in cases:
         def loss(a_, b_):
             return jnp.sum(jnp.sin(product(a_, b_)) * jnp.cos(a_).sum())
@@ -127,10 +130,16 @@ def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):
         with contraction_tangents():
             value = product(a, b)
             grads = jax.grad(loss, argnums=(0, 1))(a, b)
-            fwd = jax.jacfwd(loss)(a, b)
             grad_b_only = jax.grad(lambda b_: loss(a, b_))(b)  # a is a constant: a symbolic zero
+            if product is _cross:
+                with pytest.raises(TypeError, match="forward-mode"):
+                    jax.jacfwd(loss)(a, b)
+                fwd = plain_fwd
+            else:
+                fwd = jax.jacfwd(loss)(a, b)
         assert np.array_equal(value, plain_value), product
         for g, h in [(grads[0], plain_grad[0]), (grads[1], plain_grad[1]), (fwd, plain_fwd),
                      (grad_b_only, plain_grad[1])]:
+            assert g.shape == h.shape
             np.testing.assert_allclose(g, h, rtol=1e-13, atol=1e-13)
     assert np.allclose(_cross(cases[2][1], cases[2][2]), np.cross(cases[2][1], cases[2][2]), rtol=0, atol=1e-15)

@@ -34,10 +34,14 @@ def nominal_objective(setup):
 
 
 @pytest.mark.slow
-def test_fwd_mode_gradient_equals_rev_mode(nominal_objective):
-    f, u0, _ = nominal_objective
+def test_fwd_mode_gradient_equals_rev_mode(setup, nominal_objective):
+    cfg, base, spec = setup
+    f, u0, sc = nominal_objective
     (l_rev, _), g_rev = O.value_and_grad(f, "rev")(u0)
-    (l_fwd, _), g_fwd = O.value_and_grad(f, "fwd")(u0)
+    with pytest.raises(ValueError, match="remat=False"):  # f is prepared for reverse mode only
+        O.value_and_grad(f, "fwd")
+    f_fwd = O.make_objective(base, sc, spec, cfg, remat=False)
+    (l_fwd, _), g_fwd = O.value_and_grad(f_fwd, "fwd")(u0)
     np.testing.assert_allclose(float(l_rev), float(l_fwd), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(g_fwd), np.asarray(g_rev), rtol=1e-8, atol=1e-10)
 

@@ -78,7 +78,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         return loss, aux
 
     f.batch = torsos  # `value_and_grad` passes it as an argument: across processes a global
-    return f          # array cannot be a closed-over constant
+    f.remat = remat   # array cannot be a closed-over constant; remat: reverse mode only
+    return f
 
 
 def risk_weights(n: int, risk: str, alpha: float = 0.9) -> jnp.ndarray:
@@ -98,6 +99,9 @@ def value_and_grad(f, mode: str = "rev"):
     batch = getattr(f, "batch", None)
     if mode not in ("rev", "fwd"):
         raise ValueError(f"grad_mode {mode!r}: expected 'rev' or 'fwd'")
+    if mode == "fwd" and getattr(f, "remat", False):  # its cross products' cotangents are custom
+        raise ValueError("grad_mode 'fwd': the objective was built for reverse mode "
+                         "(make_objective(..., remat=True)); build it with remat=False")
     if mode == "rev":
         vg = jax.value_and_grad(f, has_aux=True)
     else:
