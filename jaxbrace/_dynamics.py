@@ -239,7 +239,7 @@ def _cross_unrolled(a, b):
 # d/da <a x b, c> = b x c, d/db <a x b, c> = c x a. On the 2000-step NPIC gradient (remat,
 # 2 cores, alternating in one process, 15 pairs) the backward step 382 -> 314 XLA operations
 # (dots 59 -> 21), the gradient 0.81x the time (3.8 -> 3.1 forward rollouts; vmapped over 16
-# patients 0.91x), bit for bit the same gradient. (As a multiply-and-sum with skew(b)
+# patients 0.91x; `jaxbrace bench`: 4.87 -> 3.48x), bit for bit the same gradient. (As a multiply-and-sum with skew(b)
 # instead: 0.97x; `mv` in the same custom-cotangent form: 1.07x, `mm`: 1.06x, vmapped 1.14x.)
 _cross = reverse_mode_variant(_cross_unrolled, with_cotangents(
     _cross_unrolled, lambda b, ct: _cross_unrolled(b, ct), lambda a, ct: _cross_unrolled(ct, a)))

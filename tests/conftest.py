@@ -21,7 +21,7 @@ FAST_SUITE_FLAG = "--xla_backend_optimization_level=0"
 def pytest_configure(config):
     # The default suite (-m 'not slow') runs short rollouts and compiles hundreds of
     # programs: unoptimised machine code (LLVM -O0) compiles in about 40 % less time and runs
-    # ~10x slower, 2 min 54 s against 4 min 20 s for the suite (2026-12-18, 2 cores, loaded).
+    # ~10x slower: 2 min 41 s against 4 min 20 s for the suite (2026-12-18, 2 cores, loaded).
     # Its round-off differs from -O2's in the last bits (as the older emitter's does), which
     # every test's tolerance covers. The slow tests run long jobs and keep XLA's default.
     # A user's XLA_FLAGS that sets the level is left as it is.

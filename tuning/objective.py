@@ -78,7 +78,8 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         return loss, aux
 
     f.batch = torsos  # `value_and_grad` passes it as an argument: across processes a global
-    f.remat = remat   # array cannot be a closed-over constant; remat: reverse mode only
+    #                   array cannot be a closed-over constant
+    f.remat = remat  # prepared for reverse mode only: `value_and_grad` refuses "fwd"
     return f
 
 
