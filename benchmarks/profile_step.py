@@ -1,12 +1,16 @@
 """Where a step of the rollout spends its time: XLA kernels per part of the loop.
 
-    python benchmarks/profile_step.py [PATIENTS] [STEPS] [--minor]   (default 0 = one rollout, 200)
+    python benchmarks/profile_step.py [PATIENTS] [STEPS] [--minor] [--grad]   (default 0 = one rollout, 200)
 
 Wraps the loop's parts (brace_terms, the two block eliminations, the RLS, sensors,
 status, ...) in `jax.named_scope`s, compiles the NPIC rollout (vmapped over PATIENTS
 torsos when PATIENTS > 0; with `--minor` through `jb.vmap_minor` instead of `jax.vmap`), runs it once under `jax.profiler.trace` and reads the trace
 back with jaxlib's profile reader. Prints, per part, the kernels it launches per step
-and their time per step, then the 30 slowest kernels with their output shapes.
+and their time per step, then the 30 slowest kernels with their output shapes. With
+`--grad`, the checkpointed reverse-mode gradient of the rollout's mean position MPE with
+respect to K1-K3 (`Scenario.remat`, as `jaxbrace bench` times it) instead; a part's
+backward kernels (transposes) are listed as "backward <part>", the step's recomputation
+under the part's own name.
 
 The profiler adds its own cost to every kernel: read the shares, not the absolute times
 (`jaxbrace bench` has those). What it showed on 2026-12-16 (2 cores): batched over 200
@@ -19,6 +23,11 @@ With `--minor` on 2026-12-18 (100 patients, one device, 256 kernels per step): b
 element); the slowest kernels are the legs' (3, 6, 4, 3, 3, B) mass-matrix moments
 (~10 kernels at 25-48 us) and one rotation-derivative fusion that evaluates sin and cos
 for each of its 27 outputs per ring (~70 us).
+With `--grad` (one rollout, 300 steps, after the cross product's written-out cotangents;
+314 XLA ops per backward step): the backward pass of brace_terms (its transposes: 190
+kernels per step, mostly pads, concatenates and small reductions over its (3, 6, 3) leg
+arrays) 41 % of the gradient's time, its recomputation 13 %, the two eliminations and
+their backward passes 15 %, the rest (the freeze select and flat carry, sensors, RLS) 31 %.
 """
 
 import collections
@@ -64,7 +73,8 @@ def _install_scopes():
 def _part_of(line):
     name = re.search(r'op_name="([^"]+)"', line)
     parts = re.findall(_PREFIX + r"(\w+)", name.group(1)) if name else []
-    return "/".join(parts) if parts else "other"
+    part = "/".join(parts) if parts else "other"
+    return f"backward {part}" if name and "transpose(" in name.group(1) else part
 
 
 def _kernel_part(kernel, comps, insts):
@@ -82,8 +92,8 @@ def _kernel_part(kernel, comps, insts):
 
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
-    minor = "--minor" in argv
-    argv = [a for a in argv if a != "--minor"]
+    minor, grad = "--minor" in argv, "--grad" in argv
+    argv = [a for a in argv if a not in ("--minor", "--grad")]
     n_patients = int(argv[0]) if argv else 0
     n_steps = int(argv[1]) if len(argv) > 1 else 200
     _install_scopes()
@@ -93,7 +103,18 @@ def main(argv=None):
     def rollout(torso):
         return jb.simulate(params._replace(torso=torso), scenario)[1].position_mpe
 
-    if n_patients:
+    if grad:  # the bench's gradient: reverse mode through the checkpointed rollout, wrt K1-K3
+        import jax.numpy as jnp
+
+        sc_remat = scenario._replace(remat=True)
+
+        def loss(gains):
+            ctrl = params.controller._replace(k1=gains[0], k2=gains[1], k3=gains[2])
+            return jnp.mean(jb.simulate(params._replace(controller=ctrl), sc_remat)[1].position_mpe)
+
+        c = params.controller
+        fn, arg = jax.jit(jax.grad(loss)), jnp.stack([c.k1, c.k2, c.k3])
+    elif n_patients:
         batched = jb.vmap_minor(rollout) if minor else jax.vmap(rollout)
         fn, arg = jax.jit(batched), _patients(base.torso, n_patients)
     else:
@@ -124,7 +145,8 @@ def main(argv=None):
             per_part[part] += ns
             kernels[part] += count[kernel]
             everything += ns
-    print(f"{'patients' if n_patients else 'one rollout'} {n_patients or ''}{' (vmap_minor)' if minor else ''}, {n_steps} steps; "
+    what = "gradient of one rollout" if grad else (f"patients {n_patients}" if n_patients else "one rollout")
+    print(f"{what}{' (vmap_minor)' if minor and not grad else ''}, {n_steps} steps; "
           f"scan body: {scan_body_op_count(hlo)['total']} XLA ops per step")
     for part, ns in per_part.most_common():
         print(f"{ns / 1e3 / n_steps:10.1f} us/step {100 * ns / everything:5.1f} %  "
