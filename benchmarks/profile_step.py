@@ -42,7 +42,7 @@ import tempfile
 import jax
 
 import jaxbrace as jb
-from jaxbrace.experiments.bench import _patients, benchmark_case, hlo_index, scan_body_op_count
+from jaxbrace.experiments.bench import _patients, benchmark_case, gain_loss, hlo_index, scan_body_op_count
 
 # module -> functions it calls in the loop, each profiled under its own scope
 PARTS = {
@@ -104,16 +104,10 @@ def main(argv=None):
         return jb.simulate(params._replace(torso=torso), scenario)[1].position_mpe
 
     if grad:  # the bench's gradient: reverse mode through the checkpointed rollout, wrt K1-K3
-        import jax.numpy as jnp
-
         sc_remat = scenario._replace(remat=True)
-
-        def loss(gains):
-            ctrl = params.controller._replace(k1=gains[0], k2=gains[1], k3=gains[2])
-            return jnp.mean(jb.simulate(params._replace(controller=ctrl), sc_remat)[1].position_mpe)
-
         c = params.controller
-        fn, arg = jax.jit(jax.grad(loss)), jnp.stack([c.k1, c.k2, c.k3])
+        fn = jax.jit(jax.grad(lambda gains: gain_loss(params, gains, sc_remat)))
+        arg = jax.numpy.stack([c.k1, c.k2, c.k3])
     elif n_patients:
         batched = jb.vmap_minor(rollout) if minor else jax.vmap(rollout)
         fn, arg = jax.jit(batched), _patients(base.torso, n_patients)

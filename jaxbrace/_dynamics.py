@@ -242,7 +242,7 @@ def _cross_unrolled(a, b):
 # patients 0.91x; `jaxbrace bench`: 4.87 -> 3.48x), bit for bit the same gradient. (As a multiply-and-sum with skew(b)
 # instead: 0.97x; `mv` in the same custom-cotangent form: 1.07x, `mm`: 1.06x, vmapped 1.14x.)
 _cross = reverse_mode_variant(_cross_unrolled, with_cotangents(
-    _cross_unrolled, lambda b, ct: _cross_unrolled(b, ct), lambda a, ct: _cross_unrolled(ct, a)))
+    _cross_unrolled, _cross_unrolled, lambda a, ct: _cross_unrolled(ct, a)))  # b x ct, ct x a
 
 
 def _leg_weights(brace: Brace, inv_length):

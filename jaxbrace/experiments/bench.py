@@ -110,6 +110,18 @@ def benchmark_case():
     return base, params, jb.load_scenario(controller="npic")
 
 
+def gain_loss(params, gains, scenario, torso=None):
+    """The loss whose gradient the benchmark times: gains (3, 3) rows K1, K2, K3 (per ring)
+    -> mean over the rings of the rollout's position MPE (%); torso: params' own if None."""
+    import jax.numpy as jnp
+
+    import jaxbrace as jb
+
+    c = params.controller._replace(k1=gains[0], k2=gains[1], k3=gains[2])
+    p = params._replace(controller=c, torso=params.torso if torso is None else torso)
+    return jnp.mean(jb.simulate(p, scenario)[1].position_mpe)
+
+
 _CACHED_COMPILE = """
 import sys, time
 import jaxbrace as jb
@@ -439,9 +451,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     gains0 = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
 
     def loss(gains, sc, torso=None):
-        c = params.controller._replace(k1=gains[0], k2=gains[1], k3=gains[2])
-        p = params._replace(controller=c, torso=params.torso if torso is None else torso)
-        return jnp.mean(jb.simulate(p, sc)[1].position_mpe)
+        return gain_loss(params, gains, sc, torso)
 
     scg = sc0._replace(n_steps=ng)
     fwd = jax.jit(lambda g: loss(g, scg))
