@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 
 from ._kinematics import leg_geometry, ring_poses
-from ._linalg import mm, mv, reverse_mode_variant, with_cotangents
+from ._dynamics_adjoint import brace_terms_cotangents
+from ._linalg import cross_unrolled, mm, mv, reverse_mode_variant, with_cotangents
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -225,24 +226,14 @@ class BraceTerms(NamedTuple):
     lengths: jax.Array  # (18,) leg lengths (m)
 
 
-def _cross_unrolled(a, b):
-    """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
-    return jnp.stack(
-        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
-        axis=-1,
-    )
-
-
 # a x b; in contraction_tangents() (reverse mode), with its cotangents as cross products:
 # d/da <a x b, c> = b x c, d/db <a x b, c> = c x a. On the 2000-step NPIC gradient (remat,
 # 2 cores, alternating in one process, 15 pairs) the backward step 382 -> 314 XLA operations
 # (dots 59 -> 21), the gradient 0.81x the time (3.8 -> 3.1 forward rollouts; vmapped over 16
 # patients 0.91x; `jaxbrace bench`: 4.87 -> 3.48x), bit for bit the same gradient. (As a multiply-and-sum with skew(b)
 # instead: 0.97x; `mv` in the same custom-cotangent form: 1.07x, `mm`: 1.06x, vmapped 1.14x.)
-_cross = reverse_mode_variant(_cross_unrolled, with_cotangents(
-    _cross_unrolled, _cross_unrolled, lambda a, ct: _cross_unrolled(ct, a)))  # b x ct, ct x a
+_cross = reverse_mode_variant(cross_unrolled, with_cotangents(
+    cross_unrolled, cross_unrolled, lambda a, ct: cross_unrolled(ct, a)))  # b x ct, ct x a
 
 
 def _leg_weights(brace: Brace, inv_length):
@@ -275,6 +266,11 @@ def _leg_pair_blocks(alpha, beta, arm_x, arm_y, s, jl_x, jl_y):
     so the legs are summed as four 3 x 3 moments (one reduction) before any product with J_l.
     Args: alpha, beta (n, 6); arm_x, arm_y, s (n, 6, 3); jl_x, jl_y (n, 3, 3).
     """
+    return _blocks_of_moments(_leg_pair_moments(alpha, beta, arm_x, arm_y, s), jl_x, jl_y)
+
+
+def _leg_pair_moments(alpha, beta, arm_x, arm_y, s):
+    """The four 3 x 3 moments (tl, tr, bl, br), each (n, 3, 3), of `_leg_pair_blocks`."""
     eye = jnp.eye(3, dtype=s.dtype)
     m_x, m_y = _cross(arm_x, s), _cross(arm_y, s)
     a, b = alpha[..., None, None], beta[..., None, None]
@@ -289,7 +285,12 @@ def _leg_pair_blocks(alpha, beta, arm_x, arm_y, s, jl_x, jl_y):
         a * skew(arm_x) + b * outer(m_x, s),
         a * (dot * eye - outer(arm_y, arm_x)) + b * outer(m_x, m_y),
     ], axis=2)  # (n, 6 legs, 4, 3, 3)
-    tl, tr, bl, br = jnp.moveaxis(jnp.sum(per_leg, axis=1), 1, 0)
+    return tuple(jnp.moveaxis(jnp.sum(per_leg, axis=1), 1, 0))
+
+
+def _blocks_of_moments(moments, jl_x, jl_y):
+    """(n, 6, 6) [[tl, tr J_y], [J_x^T bl, J_x^T br J_y]] from the moments of `_leg_pair_moments`."""
+    tl, tr, bl, br = moments
     jl_x_t = jnp.swapaxes(jl_x, -1, -2)
     return jnp.concatenate([
         jnp.concatenate([tl, mm(tr, jl_y)], axis=-1),
@@ -299,9 +300,9 @@ def _leg_pair_blocks(alpha, beta, arm_x, arm_y, s, jl_x, jl_y):
 
 def _point_force_load(force, arm, jl):
     """Generalised force (n, 6) on each ring of point forces (n, 6, 3) at its arms (n, 6, 3):
-    sum over the legs of jx^T f = [sum f; J_l^T sum arm x f]."""
+    sum over the legs of jx^T f = [sum f; J_l^T sum arm x f]; and sum arm x f (n, 3)."""
     total, moment = jnp.moveaxis(jnp.sum(jnp.stack([force, _cross(arm, force)], axis=2), axis=1), 1, 0)
-    return jnp.concatenate([total, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1)
+    return jnp.concatenate([total, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1), moment
 
 
 def _point_direction_rows(s, arm, jl):
@@ -331,14 +332,62 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
       q: (18,) pose; qd: (18,) its time derivative.
     Returns:
       BraceTerms (SI units: kg, kg m, kg m^2 in M; N, N m in the bias; m in lengths).
+
+    Inside `contraction_tangents()` (reverse mode), traced with its adjoint written out
+    (`_dynamics_adjoint.brace_terms_cotangents`, a `jax.custom_vjp`: the same operations,
+    rounded alike but for XLA's fusion (~1e-16); forward mode through it raises) instead of
+    JAX's transposes of its stacks and slices.
     """
+    return _brace_terms_variant(brace, q, qd)
+
+
+def _ring_kinematics(thetas, theta_dot):
+    """Rotations, left Jacobians J_l (3, 3, 3), w = J_l dtheta/dt and alpha = dJ_l/dt dtheta/dt
+    (3, 3) of the three moving rings."""
+    rot = rotation_matrix(thetas)  # (3, 3, 3) rings B, C, D
+    jl, jl_dot = jax.jvp(left_jacobian, (thetas,), (theta_dot,))
+    return rot, jl, mv(jl, theta_dot), mv(jl_dot, theta_dot)
+
+
+def _leg_kinematics(brace: Brace, d, dd, aa, ab):
+    """Per leg (18, 3) d = b - a, its rate and the joint accelerations a_a, a_b at qdd = 0 ->
+    (lengths (18,), s (18, 3), point forces g_a, g_b (18, 3) at the joints, weights
+    w_aa, w_bb, w_ab (18,)), and the intermediates the adjoint reuses (a dict)."""
+    ddd = ab - aa
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    inv_l = 1.0 / length[:, None]
+    s = d * inv_l
+    l_dot = jnp.sum(s * dd, axis=-1, keepdims=True)
+    s_dot = (dd - s * l_dot) * inv_l
+    l_ddot = jnp.sum(s_dot * dd + s * ddd, axis=-1, keepdims=True)
+    s_ddot = (ddd - 2.0 * s_dot * l_dot - s * l_ddot) * inv_l
+    c1, c2 = brace.cylinder_com[:, None], brace.piston_com[:, None]
+    gvec = brace.gravity
+    leg_inertia = brace.cylinder_inertia + brace.piston_inertia
+    force_cyl = brace.cylinder_mass[:, None] * (aa + c1 * s_ddot - gvec)
+    force_pis = brace.piston_mass[:, None] * (ab - c2 * s_ddot - gvec)
+    force_dir = leg_inertia[:, None] * s_ddot
+
+    # The limbs through the velocities of their joint points, v_a (base) and v_b (top):
+    # s' = P (v_b - v_a) with P = (I - s s^T) / l, so the cylinder moves at
+    # v_a + c1 s', the piston at v_b - c2 s', and a leg's kinetic energy is
+    # 1/2 [v_a; v_b]^T W [v_a; v_b] with every 3 x 3 block of W of the form
+    # alpha I + beta s s^T (P^2 = P / l); see `_leg_weights`. Its generalised forces are
+    # those of two point forces, g_a at a and g_b at b.
+    weights = _leg_weights(brace, inv_l[:, 0])
+    load = inv_l * (c1 * force_cyl - c2 * force_pis + force_dir)
+    shear = load - s * jnp.sum(s * load, axis=-1, keepdims=True)  # P (c1 f_c - c2 f_p + f_s)
+    saved = dict(d=d, dd=dd, ddd=ddd, inv_l=inv_l, s=s, l_dot=l_dot, s_dot=s_dot, l_ddot=l_ddot,
+                 s_ddot=s_ddot, force_cyl=force_cyl, force_pis=force_pis, force_dir=force_dir, load=load)
+    return (length, s, force_cyl - shear, force_pis + shear) + weights, saved
+
+
+def _brace_terms_forward(brace: Brace, q, qd):
+    """(BraceTerms, the intermediates of `_dynamics_adjoint.brace_terms_cotangents`)."""
     dtype = q.dtype
     q6, qd6 = q.reshape(3, 6), qd.reshape(3, 6)
     thetas, theta_dot = q6[:, 3:], qd6[:, 3:]
-    rot = rotation_matrix(thetas)  # (3, 3, 3) rings B, C, D
-    jl, jl_dot = jax.jvp(left_jacobian, (thetas,), (theta_dot,))
-    omega = mv(jl, theta_dot)
-    alpha = mv(jl_dot, theta_dot)
+    rot, jl, omega, alpha = _ring_kinematics(thetas, theta_dot)
     zero3 = jnp.zeros((1, 3), dtype)
 
     # Bodies 0..3 (0 = fixed ring A); SGP k joins body k (base) and k + 1 (top).
@@ -358,43 +407,27 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
 
     a, va, aa = point_motion(arm_a, slice(0, 3))
     b, vb, ab = point_motion(arm_b, slice(1, 4))
-    d, dd, ddd = (x.reshape(18, 3) for x in (b - a, vb - va, ab - aa))
-    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    inv_l = 1.0 / length[:, None]
-    s = d * inv_l
-    l_dot = jnp.sum(s * dd, axis=-1, keepdims=True)
-    s_dot = (dd - s * l_dot) * inv_l
-    l_ddot = jnp.sum(s_dot * dd + s * ddd, axis=-1, keepdims=True)
-    s_ddot = (ddd - 2.0 * s_dot * l_dot - s * l_ddot) * inv_l
-    aa, ab = aa.reshape(18, 3), ab.reshape(18, 3)
-    c1, c2 = brace.cylinder_com[:, None], brace.piston_com[:, None]
-    gvec = brace.gravity
-    leg_inertia = brace.cylinder_inertia + brace.piston_inertia
-    force_cyl = brace.cylinder_mass[:, None] * (aa + c1 * s_ddot - gvec)
-    force_pis = brace.piston_mass[:, None] * (ab - c2 * s_ddot - gvec)
-    force_dir = leg_inertia[:, None] * s_ddot
-
-    # The limbs through the velocities of their joint points, v_a (base) and v_b (top):
-    # s' = P (v_b - v_a) with P = (I - s s^T) / l, so the cylinder moves at
-    # v_a + c1 s', the piston at v_b - c2 s', and a leg's kinetic energy is
-    # 1/2 [v_a; v_b]^T W [v_a; v_b] with every 3 x 3 block of W of the form
-    # alpha I + beta s s^T (P^2 = P / l); see `_leg_weights`. Its generalised forces are
-    # those of two point forces, g_a at a and g_b at b.
+    (length, s, g_a, g_b, w_aa, w_bb, w_ab), leg_saved = _leg_kinematics(
+        brace, *(x.reshape(18, 3) for x in (b - a, vb - va, aa, ab)))
     sgp = (3, 6)
-    w_aa, w_bb, w_ab = (w.reshape(sgp) for w in _leg_weights(brace, inv_l[:, 0]))
+    w_aa, w_bb, w_ab = (w.reshape(sgp) for w in (w_aa, w_bb, w_ab))
     m_c, m_p = brace.cylinder_mass.reshape(sgp), brace.piston_mass.reshape(sgp)
-    shear = inv_l * (c1 * force_cyl - c2 * force_pis + force_dir)
-    shear = shear - s * jnp.sum(s * shear, axis=-1, keepdims=True)  # P (c1 f_c - c2 f_p + f_s)
-    g_a, g_b = (x.reshape(3, 6, 3) for x in (force_cyl - shear, force_pis + shear))
+    g_a, g_b = (x.reshape(3, 6, 3) for x in (g_a, g_b))
     s3 = s.reshape(3, 6, 3)
     jl_base, arm_a1 = jl[:2], arm_a[1:]  # SGP 2, 3: base ring B, C (SGP 1's base is ring A)
-    top = _leg_pair_blocks(m_p + w_bb, -w_bb, arm_b, arm_b, s3, jl, jl)  # ring k, SGP k
-    base = _leg_pair_blocks(m_c[1:] + w_aa[1:], -w_aa[1:], arm_a1, arm_a1, s3[1:], jl_base, jl_base)
-    off = _leg_pair_blocks(w_ab[1:], -w_ab[1:], arm_a1, arm_b[1:], s3[1:], jl_base, jl[1:])
-    top_gen = _point_force_load(g_b, arm_b, jl)  # (3, 6)
-    base_gen = _point_force_load(g_a[1:], arm_a1, jl_base)  # (2, 6)
+    # Each kind of 6 x 6 leg block: (alpha, beta, arm_x, arm_y, s, J_l,x, J_l,y) of _leg_pair_blocks.
+    pairs = dict(
+        top=(m_p + w_bb, -w_bb, arm_b, arm_b, s3, jl, jl),  # ring k, SGP k
+        base=(m_c[1:] + w_aa[1:], -w_aa[1:], arm_a1, arm_a1, s3[1:], jl_base, jl_base),
+        off=(w_ab[1:], -w_ab[1:], arm_a1, arm_b[1:], s3[1:], jl_base, jl[1:]),
+    )
+    moments = {k: _leg_pair_moments(*p[:5]) for k, p in pairs.items()}
+    top, base, off = (_blocks_of_moments(moments[k], *pairs[k][5:]) for k in ("top", "base", "off"))
+    top_gen, top_moment = _point_force_load(g_b, arm_b, jl)  # (3, 6)
+    base_gen, base_moment = _point_force_load(g_a[1:], arm_a1, jl_base)  # (2, 6)
 
     # Rings: translational m, rotational J_l^T I_w J_l; bias -m g and J_l^T (I_w alpha + w x I_w w).
+    gvec = brace.gravity
     inertia_w = mm(mm(rot, brace.ring_inertia), jnp.swapaxes(rot, -1, -2))
     rot_mass = mm(mm(jnp.swapaxes(jl, -1, -2), inertia_w), jl)
     i_w = mv(inertia_w, omega)
@@ -422,4 +455,36 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
         [jsub[0], jj[1], z6],
         [z6, jsub[1], jj[2]],
     ])
-    return BraceTerms(mass=mass, bias=bias, jacobian=jacobian, lengths=length)
+    terms = BraceTerms(mass=mass, bias=bias, jacobian=jacobian, lengths=length)
+    saved = dict(thetas=thetas, theta_dot=theta_dot, omega=omega, alpha=alpha, rot=rot,
+                 arm_a=arm_a, arm_b=arm_b, g_a=g_a, g_b=g_b, legs=leg_saved, pairs=pairs,
+                 moments=moments, top_moment=top_moment, base_moment=base_moment,
+                 inertia_w=inertia_w, i_w=i_w, moment=moment)
+    return terms, saved
+
+
+@jax.custom_vjp
+def _brace_terms_reverse(brace: Brace, q, qd):
+    return _brace_terms_forward(brace, q, qd)[0]
+
+
+def _brace_terms_reverse_fwd(brace, q, qd):
+    terms, saved = _brace_terms_forward(brace, q, qd)
+    # the rings' kinematics linearised here, with the forward pass (XLA merges the two evaluations)
+    saved["ring_pullback"] = jax.vjp(_ring_kinematics, saved["thetas"], saved["theta_dot"])[1]
+    return terms, (brace, q, qd, saved)
+
+
+def _brace_terms_reverse_bwd(residuals, cotangents):
+    brace, q, qd, saved = residuals
+    q_bar, qd_bar = brace_terms_cotangents(
+        brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
+    # The brace's own cotangent by JAX's transposes (XLA drops it where nothing differentiates
+    # with respect to the brace, as the rollouts' gradients do not).
+    _, brace_pullback = jax.vjp(lambda b: _brace_terms_forward(b, q, qd)[0], brace)
+    return brace_pullback(cotangents)[0], q_bar, qd_bar
+
+
+_brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd)
+_brace_terms_variant = reverse_mode_variant(lambda brace, q, qd: _brace_terms_forward(brace, q, qd)[0],
+                                            _brace_terms_reverse)

@@ -154,6 +154,16 @@ def with_dot_tangent(unrolled, contraction):
     return product
 
 
+def cross_unrolled(a, b):
+    """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
+    return jnp.stack(
+        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
+        axis=-1,
+    )
+
+
 def _sum_to_shape(g, shape):
     """g summed over the axes that broadcasting added to an operand of `shape`."""
     lead = g.ndim - len(shape)
