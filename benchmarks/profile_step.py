@@ -28,6 +28,12 @@ With `--grad` (one rollout, 300 steps, after the cross product's written-out cot
 kernels per step, mostly pads, concatenates and small reductions over its (3, 6, 3) leg
 arrays) 41 % of the gradient's time, its recomputation 13 %, the two eliminations and
 their backward passes 15 %, the rest (the freeze select and flat carry, sensors, RLS) 31 %.
+After brace_terms' adjoint was written out (`_dynamics_adjoint`, 2026-12-18, 316 ops per
+backward step; the parts split by named scopes on its functions): the recomputed forward pass
+with the adjoint's intermediates 108 kernels per step, 25 % of the gradient's time (the
+plain forward pass: 59 kernels), the legs' 6 x 6 block cotangents 44 kernels (9 %), the rest
+of the adjoint ~40 kernels (~8 %): the recomputation, whose intermediates XLA CPU writes out
+as separate fusions, is now the larger share.
 """
 
 import collections
