@@ -19,7 +19,8 @@ arrays), 41 % of the NPIC gradient's time. Two XLA CPU habits shape the code her
     element. The ring-level 3 x 3 contractions are therefore written as reductions
     (`_mv`, `_mm`: a reduction's output is materialised), and the rotations' cotangent is
     a dot (`_outer_sum`), which reads its materialised operands once;
-  * `lax.optimization_barrier` does not stop fusion on CPU (it is removed before fusion).
+  * `lax.optimization_barrier` does not stop fusion on CPU (it is removed before fusion),
+    and a sum over a stacked axis is rewritten into adds (the same operations, bit for bit).
 The tests (tests/test_dynamics_adjoint.py) check every output cotangent against JAX's own
 reverse mode of the same function to ~1e-15 relative.
 """
@@ -55,12 +56,6 @@ def _outer_sum(u, v):
 
 def _dot(u, v):
     return jnp.sum(u * v, axis=-1)
-
-
-def _materialised_sum(*terms):
-    """The sum of terms as one reduction over a stacked axis: its output is materialised,
-    where a chain of adds would be fused into, and recomputed by, each of its consumers."""
-    return jnp.sum(jnp.stack(terms), axis=0)
 
 
 def _trace(m):
@@ -167,19 +162,19 @@ def _leg_kinematics_cotangents(brace, saved, outputs_bar, weights_pullback):
     # s' = (d' - s l') / l, l' = s . d'
     v = s_dot_bar * inv_l
     l_dot_bar = -2.0 * dot(s_dot, u) - dot(s, v)
-    dd_bar = _materialised_sum(l_ddot_bar * s_dot, v, l_dot_bar * s)
-    aa_bar = _materialised_sum(m_c * f_c_bar, -ddd_bar)
-    ab_bar = _materialised_sum(m_p * f_p_bar, ddd_bar)
-    # 1 / l enters the weights, load, s'' and s' (x / l's derivative is -x / l^2 ... written
-    # per factor: d/d(1/l) of (y / l) is y)
+    dd_bar = l_ddot_bar * s_dot + v + l_dot_bar * s
+    aa_bar = m_c * f_c_bar - ddd_bar
+    ab_bar = m_p * f_p_bar + ddd_bar
+    # k = 1 / l multiplies load, s'' and s' (each the product of k with what it saved divided by
+    # k) and enters the weights
     inv_l_bar = (dot(c1 * saved["force_cyl"] - c2 * saved["force_pis"] + saved["force_dir"], load_bar)
                  + dot(saved["s_ddot"], s_ddot_bar) / inv_l + dot(s_dot, s_dot_bar) / inv_l
                  + weights_pullback(tuple(outputs_bar[4:]))[0][:, None])
-    s_bar = _materialised_sum(s_bar, -dot(s, load) * shear_bar, -s_shear_bar * load, -l_ddot * u,
-                              l_ddot_bar * ddd, -l_dot * v, l_dot_bar * dd)
+    s_bar = (s_bar - dot(s, load) * shear_bar - s_shear_bar * load - l_ddot * u + l_ddot_bar * ddd
+             - l_dot * v + l_dot_bar * dd)
     # s = d / l, l = |d|
     length_total_bar = length_bar[:, None] - inv_l * inv_l * (inv_l_bar + dot(saved["d"], s_bar))
-    d_bar = _materialised_sum(inv_l * s_bar, length_total_bar * s)
+    d_bar = inv_l * s_bar + length_total_bar * s
     return d_bar, dd_bar, aa_bar, ab_bar
 
 
@@ -192,7 +187,7 @@ def _point_motion_cotangents(x_bar, v_bar, acc_bar, arm_bar, arm, omega, alpha, 
     w_arm_bar = _cross(acc_bar, w)
     omega_bar = jnp.sum(_cross(arm, v_bar) + _cross(w_arm, acc_bar) + _cross(arm, w_arm_bar), axis=1)
     alpha_bar = jnp.sum(_cross(arm, acc_bar), axis=1)
-    arm_total = _materialised_sum(arm_bar, x_bar, _cross(v_bar, w), _cross(acc_bar, al), _cross(w_arm_bar, w))
+    arm_total = arm_bar + x_bar + _cross(v_bar, w) + _cross(acc_bar, al) + _cross(w_arm_bar, w)
     rot_bar = _outer_sum(arm_total, points)
     return rot_bar, jnp.sum(x_bar, axis=1), jnp.sum(v_bar, axis=1), omega_bar, alpha_bar
 
