@@ -27,7 +27,7 @@ import jax.numpy as jnp
 
 from ._kinematics import leg_geometry, ring_poses
 from ._dynamics_adjoint import brace_terms_cotangents
-from ._linalg import cross_unrolled, mm, mv, reverse_mode_variant, with_cotangents
+from ._linalg import cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -274,10 +274,6 @@ def _leg_pair_moments(alpha, beta, arm_x, arm_y, s):
     eye = jnp.eye(3, dtype=s.dtype)
     m_x, m_y = _cross(arm_x, s), _cross(arm_y, s)
     a, b = alpha[..., None, None], beta[..., None, None]
-
-    def outer(u, v):
-        return u[..., :, None] * v[..., None, :]
-
     dot = jnp.sum(arm_x * arm_y, axis=-1)[..., None, None]
     per_leg = jnp.stack([
         a * eye + b * outer(s, s),
@@ -463,9 +459,13 @@ def _brace_terms_forward(brace: Brace, q, qd):
     return terms, saved
 
 
-@jax.custom_vjp
-def _brace_terms_reverse(brace: Brace, q, qd):
+def _brace_terms_values(brace: Brace, q, qd) -> BraceTerms:
+    """brace_terms' values: JAX's transposes outside contraction_tangents(), the written-out
+    adjoint (as `_brace_terms_reverse`) inside."""
     return _brace_terms_forward(brace, q, qd)[0]
+
+
+_brace_terms_reverse = jax.custom_vjp(_brace_terms_values)
 
 
 def _brace_terms_reverse_fwd(brace, q, qd):
@@ -481,10 +481,9 @@ def _brace_terms_reverse_bwd(residuals, cotangents):
         brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
     # The brace's own cotangent by JAX's transposes (XLA drops it where nothing differentiates
     # with respect to the brace, as the rollouts' gradients do not).
-    _, brace_pullback = jax.vjp(lambda b: _brace_terms_forward(b, q, qd)[0], brace)
+    _, brace_pullback = jax.vjp(lambda b: _brace_terms_values(b, q, qd), brace)
     return brace_pullback(cotangents)[0], q_bar, qd_bar
 
 
 _brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd)
-_brace_terms_variant = reverse_mode_variant(lambda brace, q, qd: _brace_terms_forward(brace, q, qd)[0],
-                                            _brace_terms_reverse)
+_brace_terms_variant = reverse_mode_variant(_brace_terms_values, _brace_terms_reverse)

@@ -29,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from ._linalg import cross_unrolled as _cross
+from ._linalg import outer as _outer
 
 
 def _t(m):
@@ -43,10 +44,6 @@ def _mv(a, x):
 def _mm(a, b):
     """(..., 3, 3) @ (..., 3, 3) as one reduction."""
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
-
-
-def _outer(u, v):
-    return u[..., :, None] * v[..., None, :]
 
 
 def _outer_sum(u, v):

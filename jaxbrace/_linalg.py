@@ -164,6 +164,11 @@ def cross_unrolled(a, b):
     )
 
 
+def outer(u, v):
+    """u v^T over the last axis (broadcasting): (..., n), (..., m) -> (..., n, m)."""
+    return u[..., :, None] * v[..., None, :]
+
+
 def _sum_to_shape(g, shape):
     """g summed over the axes that broadcasting added to an operand of `shape`."""
     lead = g.ndim - len(shape)
