@@ -469,21 +469,36 @@ _brace_terms_reverse = jax.custom_vjp(_brace_terms_values)
 
 
 def _brace_terms_reverse_fwd(brace, q, qd):
+    # (symbolic_zeros=True: every leaf arrives as a CustomVJPPrimal, its value and whether it is
+    # differentiated)
+    brace_perturbed = any(leaf.perturbed for leaf in jax.tree.leaves(brace, is_leaf=_is_primal))
+    brace, q, qd = jax.tree.map(lambda leaf: leaf.value, (brace, q, qd), is_leaf=_is_primal)
     terms, saved = _brace_terms_forward(brace, q, qd)
     # the rings' kinematics linearised here, with the forward pass (XLA merges the two evaluations)
     saved["ring_pullback"] = jax.vjp(_ring_kinematics, saved["thetas"], saved["theta_dot"])[1]
-    return terms, (brace, q, qd, saved)
+    # whether the brace is differentiated, told to the backward pass by the residuals' structure
+    return terms, (brace, q, qd, saved, () if brace_perturbed else None)
+
+
+def _is_primal(leaf):
+    return isinstance(leaf, jax.custom_derivatives.CustomVJPPrimal)
 
 
 def _brace_terms_reverse_bwd(residuals, cotangents):
-    brace, q, qd, saved = residuals
+    brace, q, qd, saved, brace_perturbed = residuals
+    cotangents = jax.tree.map(  # an output nothing depends on has a symbolic zero cotangent
+        lambda c: jnp.zeros(c.shape, c.dtype) if isinstance(c, jax.custom_derivatives.SymbolicZero) else c,
+        cotangents, is_leaf=lambda c: isinstance(c, jax.custom_derivatives.SymbolicZero))
     q_bar, qd_bar = brace_terms_cotangents(
         brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
-    # The brace's own cotangent by JAX's transposes (XLA drops it where nothing differentiates
-    # with respect to the brace, as the rollouts' gradients do not).
+    if brace_perturbed is None:  # the rollouts' gradients (wrt gains, torso, ...): no brace cotangent
+        return None, q_bar, qd_bar
+    # The brace's own cotangent by JAX's transposes. Traced only where the brace is
+    # differentiated: tracing it (and XLA dropping it again) was ~2 s of the 2000-step NPIC
+    # gradient's 7-9 s trace and lowering.
     _, brace_pullback = jax.vjp(lambda b: _brace_terms_values(b, q, qd), brace)
     return brace_pullback(cotangents)[0], q_bar, qd_bar
 
 
-_brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd)
+_brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd, symbolic_zeros=True)
 _brace_terms_variant = reverse_mode_variant(_brace_terms_values, _brace_terms_reverse)
