@@ -156,12 +156,15 @@ def with_dot_tangent(unrolled, contraction):
 
 def cross_unrolled(a, b):
     """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
-    return jnp.stack(
-        [a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-         a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-         a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]],
-        axis=-1,
-    )
+    a0, a1, a2 = _components(a)
+    b0, b1, b2 = _components(b)
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _components(v):
+    """The entries of the last axis, each indexed once (each index is two traced equations:
+    the unrolled products are most of a step's, and tracing time grows with them)."""
+    return tuple(v[..., i] for i in range(v.shape[-1]))
 
 
 def outer(u, v):
@@ -200,10 +203,12 @@ def with_cotangents(product, cotangent_a, cotangent_b):
     return fn
 
 
+# x[..., j:j + 1] and a[..., :, j:j + 1] are one slice each, where x[..., None, j] traces a
+# slice, a squeeze and a reshape: the same XLA computation, a sixth fewer equations per step
 def _mv_unrolled(a, x):
-    out = a[..., 0] * x[..., None, 0]
+    out = a[..., 0] * x[..., 0:1]
     for j in range(1, a.shape[-1]):
-        out = out + a[..., j] * x[..., None, j]
+        out = out + a[..., j] * x[..., j:j + 1]
     return out
 
 
@@ -212,9 +217,9 @@ def _mv_contraction(a, x):
 
 
 def _mm_unrolled(a, b):
-    out = a[..., :, 0, None] * b[..., None, 0, :]
+    out = a[..., :, 0:1] * b[..., 0:1, :]
     for j in range(1, a.shape[-1]):
-        out = out + a[..., :, j, None] * b[..., None, j, :]
+        out = out + a[..., :, j:j + 1] * b[..., j:j + 1, :]
     return out
 
 
