@@ -95,10 +95,11 @@ def test_unused_outputs_and_an_undifferentiated_brace(brace, rng):
     def lengths_loss(fn, b, a):
         return jnp.sum(fn(b, a, qd).lengths ** 2)  # M, the bias and J unused
 
-    for argnums in (1, (0, 1)):
-        want = jax.grad(lambda b, a: lengths_loss(_by_jax, b, a), argnums)(brace, q)
-        got = jax.jit(jax.grad(lambda b, a: lengths_loss(_written_out, b, a), argnums))(brace, q)
-        assert _relative_error(jax.tree.leaves(got), jax.tree.leaves(want)) < 1e-13, argnums
+    want = jax.jit(jax.grad(lambda b, a: lengths_loss(_by_jax, b, a), (0, 1)))(brace, q)
+    got = jax.jit(jax.grad(lambda b, a: lengths_loss(_written_out, b, a), (0, 1)))(brace, q)
+    assert _relative_error(jax.tree.leaves(got), jax.tree.leaves(want)) < 1e-13
+    got_q = jax.jit(jax.grad(lambda a: lengths_loss(_written_out, brace, a)))(q)
+    assert _relative_error([got_q], [want[1]]) < 1e-13
     q_only, with_brace = (_n_equations(jax.make_jaxpr(
         jax.grad(lambda b, a: lengths_loss(_written_out, b, a), argnums))(brace, q).jaxpr)
         for argnums in (1, (0, 1)))
