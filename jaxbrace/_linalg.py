@@ -311,16 +311,17 @@ def gauss_jordan(a, b, pivoting: bool = True):
     n = a.shape[-1]
     m = jnp.concatenate([a, b], axis=-1)  # (..., n, n + k)
     rows = jnp.arange(n)
+    # (columns and rows taken as j:j + 1 slices: one traced equation each, the same values)
     for j in range(n):
         e_j = (rows == j).astype(m.dtype)
         if pivoting and j < n - 1:
             candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
             pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
             row_p = mv(jnp.swapaxes(m, -1, -2), pick)  # the picked row
-            m = m + (e_j - pick)[..., :, None] * (row_p - m[..., j, :])[..., None, :]
-        pivot_row = m[..., j, :] / m[..., j, j][..., None]
+            m = m + (e_j - pick)[..., :, None] * (row_p[..., None, :] - m[..., j:j + 1, :])
+        pivot_row = m[..., j:j + 1, :] / m[..., j:j + 1, j:j + 1]  # (..., 1, n + k)
         # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.
-        m = m - (m[..., :, j] - e_j)[..., :, None] * pivot_row[..., None, :]
+        m = m - (m[..., :, j:j + 1] - e_j[:, None]) * pivot_row
     return m[..., :, n:]
 
 
