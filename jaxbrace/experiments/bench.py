@@ -172,6 +172,23 @@ def _emitters(make_jitted, arg, compiled, compile_s, n_per_call, pairs, fast_com
                 run_time_older_over_default=ratio)
 
 
+def traced_equations(jaxpr) -> int:
+    """Equations of a jaxpr, those of the jaxprs inside its equations (loop bodies, calls,
+    custom rules) included: what JAX's transformations and lowering walk."""
+    from jax.extend.core import jaxprs_in_params
+
+    return sum(1 + sum(traced_equations(sub) for sub in jaxprs_in_params(e.params)) for e in jaxpr.eqns)
+
+
+def _fresh_trace_and_lower(make_jitted, arg) -> dict:
+    """JAX's share of a compile: a fresh trace and lowering (seconds; JAX's own caches warm,
+    the first one in a process takes about twice as long) and the traced equations."""
+    t = time.perf_counter()
+    traced = make_jitted().trace(arg)
+    traced.lower()
+    return dict(trace_and_lower_s=time.perf_counter() - t, traced_equations=traced_equations(traced.jaxpr.jaxpr))
+
+
 def _memory_bytes(compiled):
     """XLA's buffer assignment of one call: arguments + outputs + temporaries (bytes)."""
     try:
@@ -387,9 +404,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
                                   size["pairs"])
     res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
                                                      ratio=ratio)
-    t = time.perf_counter()
-    make_roll().trace(params).lower()  # a fresh trace: JAX's share of the compile time
-    res["single"]["trace_and_lower_s"] = time.perf_counter() - t
+    res["single"].update(_fresh_trace_and_lower(make_roll, params))
     res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
                                           fast_compile)
     cold, warm = _persistent_cache_compile_s(n1)
@@ -484,6 +499,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         if name == "reverse, checkpointed":
             res["gradients"]["modes"][name]["emitters"] = _emitters(
                 make_checkpointed, gains0, c, comp_s, 1, size["grad_pairs"], fast_compile)
+            res["gradients"]["modes"][name].update(_fresh_trace_and_lower(make_checkpointed, gains0))
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
@@ -636,6 +652,11 @@ def _plot(res, path):
     plt.close(fig)
 
 
+def _count(n) -> str:
+    """An integer with thousands separators; '?' for a bench.json that lacks it."""
+    return "?" if n is None else f"{n:,}"
+
+
 def _fmt(v, digits=3):
     if v is None:
         return "—"
@@ -704,6 +725,7 @@ def _minor_sentence(res) -> str:
 
 def _readme(res):
     s, lim, g = res["single"], res["limit"], res["gradients"]
+    checkpointed = g["modes"].get("reverse, checkpointed", {})
     lines = [
         "# Benchmark: the closed-loop step and its peers",
         "",
@@ -762,10 +784,15 @@ def _readme(res):
         f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
-        "JAX's tracing and lowering of the step's ~4,500 primitives is a small part (a second, "
+        f"JAX's tracing and lowering of the rollout's {_count(s.get('traced_equations'))} traced "
+        "equations is a small part (a second, "
         f"fresh trace and lowering of the rollout: {s.get('trace_and_lower_s', float('nan')):.2f} s; "
-        "the first, with JAX's caches cold, about twice that), the rest is XLA's CPU code "
-        "generation (its HLO passes take ~0.3 s); XLA's older loop emitter takes a quarter to a third of it away "
+        "the first, with JAX's caches cold, about twice that; of the checkpointed gradient's "
+        f"{_count(checkpointed.get('traced_equations'))}: "
+        f"{checkpointed.get('trace_and_lower_s', float('nan')):.2f} s), "
+        "the rest is XLA's: its HLO passes (~1 s of the rollout's compile and ~5 s of the gradient's "
+        "on 2026-12-20, `TF_CPP_VMODULE=cpu_compiler=1`) and CPU code generation of each "
+        "kernel; XLA's older loop emitter takes a quarter to a third of it away "
         "(below), and the command line's persistent compilation cache removes it from every "
         "run after the first (see below).",
     ]
