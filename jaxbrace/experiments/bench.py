@@ -181,8 +181,13 @@ def traced_equations(jaxpr) -> int:
 
 
 def _fresh_trace_and_lower(make_jitted, arg) -> dict:
-    """JAX's share of a compile: a fresh trace and lowering (seconds; JAX's own caches warm,
-    the first one in a process takes about twice as long) and the traced equations."""
+    """JAX's share of a compile: a trace and lowering with JAX's caches cleared (seconds; as
+    in a fresh process: with them warm, the inner jitted rollout's trace and linearisation are
+    reused, 0.32 against ~1 s for the rollout, 0.69 against ~6 s for the checkpointed gradient,
+    2026-12-20) and the traced equations. Compiled executables held elsewhere stay valid."""
+    import jax
+
+    jax.clear_caches()
     t = time.perf_counter()
     traced = make_jitted().trace(arg)
     traced.lower()
@@ -785,9 +790,8 @@ def _readme(res):
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
         f"JAX's tracing and lowering of the rollout's {_count(s.get('traced_equations'))} traced "
-        "equations is a small part (a second, "
-        f"fresh trace and lowering of the rollout: {s.get('trace_and_lower_s', float('nan')):.2f} s; "
-        "the first, with JAX's caches cold, about twice that; of the checkpointed gradient's "
+        "equations is a part of it (a trace and lowering with JAX's caches cleared: "
+        f"{s.get('trace_and_lower_s', float('nan')):.2f} s; of the checkpointed gradient's "
         f"{_count(checkpointed.get('traced_equations'))}: "
         f"{checkpointed.get('trace_and_lower_s', float('nan')):.2f} s), "
         "the rest is XLA's: its HLO passes (~1 s of the rollout's compile and ~5 s of the gradient's "
