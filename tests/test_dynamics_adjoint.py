@@ -5,10 +5,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.extend.core import jaxprs_in_params
 from conftest import random_pose
 
 from jaxbrace import _dynamics
+from jaxbrace.experiments.bench import traced_equations
 from jaxbrace._linalg import contraction_tangents
 
 
@@ -77,16 +77,6 @@ def test_forward_mode_through_the_written_out_adjoint_raises(brace, rng):
         jax.jvp(lambda a: _written_out(brace, a, qd).mass, (q,), (jnp.ones(18),))
 
 
-def _n_equations(jaxpr):
-    """Equations of a closed jaxpr, those of the jaxprs inside it included."""
-    count = 0
-    for eqn in jaxpr.eqns:
-        count += 1
-        for sub in jaxprs_in_params(eqn.params):
-            count += _n_equations(sub)
-    return count
-
-
 def test_unused_outputs_and_an_undifferentiated_brace(brace, rng):
     """Symbolic zeros: outputs nothing depends on, and a brace that is not differentiated,
     whose pullback the backward pass then does not trace (the rollouts' gradients)."""
@@ -100,7 +90,7 @@ def test_unused_outputs_and_an_undifferentiated_brace(brace, rng):
     assert _relative_error(jax.tree.leaves(got), jax.tree.leaves(want)) < 1e-13
     got_q = jax.jit(jax.grad(lambda a: lengths_loss(_written_out, brace, a)))(q)
     assert _relative_error([got_q], [want[1]]) < 1e-13
-    q_only, with_brace = (_n_equations(jax.make_jaxpr(
+    q_only, with_brace = (traced_equations(jax.make_jaxpr(
         jax.grad(lambda b, a: lengths_loss(_written_out, b, a), argnums))(brace, q).jaxpr)
         for argnums in (1, (0, 1)))
     assert q_only < 0.8 * with_brace, (q_only, with_brace)

@@ -409,7 +409,6 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
                                   size["pairs"])
     res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
                                                      ratio=ratio)
-    res["single"].update(_fresh_trace_and_lower(make_roll, params))
     res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
                                           fast_compile)
     cold, warm = _persistent_cache_compile_s(n1)
@@ -504,7 +503,6 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         if name == "reverse, checkpointed":
             res["gradients"]["modes"][name]["emitters"] = _emitters(
                 make_checkpointed, gains0, c, comp_s, 1, size["grad_pairs"], fast_compile)
-            res["gradients"]["modes"][name].update(_fresh_trace_and_lower(make_checkpointed, gains0))
     if not quick:
         n_pat, n_steps = MEMORY_CHECK
         scm = sc0._replace(n_steps=n_steps, remat=True)
@@ -584,6 +582,13 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     log(f"mjx single {peers['mjx single']['us_per_step']:.1f} us/step; batched "
         f"{peers['mjx batched']['us_per_patient_step']:.2f} us per patient-step")
     res["peers"] = peers
+
+    # JAX's share of the compile times, last: it clears JAX's caches (which every timing above
+    # would otherwise see in another state than before)
+    res["single"].update(_fresh_trace_and_lower(make_roll, params))
+    if "reverse, checkpointed" in res["gradients"]["modes"]:
+        res["gradients"]["modes"]["reverse, checkpointed"].update(
+            _fresh_trace_and_lower(make_checkpointed, gains0))
 
     res["targets"] = _targets(res)
     res["bench_wall_s"] = time.perf_counter() - t_start
