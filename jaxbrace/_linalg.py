@@ -156,9 +156,15 @@ def with_dot_tangent(unrolled, contraction):
 
 def cross_unrolled(a, b):
     """a x b over the last axis (broadcasting), as plain multiplies (fuses with its users)."""
-    a0, a1, a2 = (a[..., i:i + 1] for i in range(3))  # one slice each (see `_mv_unrolled`)
-    b0, b1, b2 = (b[..., i:i + 1] for i in range(3))
-    return jnp.concatenate([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+    a0, a1, a2 = _components(a)
+    b0, b1, b2 = _components(b)
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
+def _components(v):
+    """The entries of the last axis, each indexed once (each index is two traced equations:
+    the unrolled products are most of a step's, and tracing time grows with them)."""
+    return tuple(v[..., i] for i in range(v.shape[-1]))
 
 
 def outer(u, v):
@@ -198,8 +204,7 @@ def with_cotangents(product, cotangent_a, cotangent_b):
 
 
 # x[..., j:j + 1] and a[..., :, j:j + 1] are one slice each, where x[..., None, j] traces a
-# slice, a squeeze and a reshape: the same XLA computation, with these and the cross product's
-# about a fifth fewer equations per step (JAX's tracing and transformations scale with them)
+# slice, a squeeze and a reshape: the same XLA computation, a sixth fewer equations per step
 def _mv_unrolled(a, x):
     out = a[..., 0] * x[..., 0:1]
     for j in range(1, a.shape[-1]):
