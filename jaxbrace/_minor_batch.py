@@ -5,7 +5,9 @@
 as `jax.vmap(fn)` (to round-off: sums fuse in another order) by evaluating fn's jaxpr
 with a trailing batch axis on every batched value; the model code is not rewritten, only
 this interpreter knows the layout. Rules (a batched value of sample shape s is s + (B,)):
-  elementwise operations: unbatched operands broadcast to s + (B,);
+  elementwise operations: unbatched operands broadcast to s + (B,); a batched predicate
+  broadcast over BROADCAST_ONCE_MIN or more times its size is first computed in a kernel
+  of its own (`_computed_once`: XLA would evaluate it again for every element);
   broadcast, reshape, squeeze, slice, pad, transpose, reductions, argmax/argmin: the same
   operation with the batch axis appended to their parameters;
   concatenate and stack: each operand written into a zero buffer (dynamic_update_slice):
@@ -23,6 +25,8 @@ It reads jaxpr primitives by name and parameter, so it is tied to the pinned jax
 (tests/test_minor_batch.py checks it against jax.vmap). Speed: benchmarks/minor_vmap_probe.py
 and results/bench/README.md.
 """
+
+import math
 
 import jax
 import jax.numpy as jnp
@@ -45,6 +49,7 @@ _REDUCTIONS = frozenset("reduce_sum reduce_max reduce_min reduce_prod reduce_and
 _UNROLLED_REDUCTIONS = {"reduce_sum": lax.add, "reduce_max": lax.max, "reduce_min": lax.min,
                         "reduce_prod": lax.mul, "reduce_and": lax.bitwise_and, "reduce_or": lax.bitwise_or}
 UNROLL_REDUCTION_MAX = 32  # reductions over at most this many elements become fused adds
+BROADCAST_ONCE_MIN = 16  # a batched predicate broadcast to this many times its size: `_computed_once`
 _INLINED = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
             "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
             "remat": "jaxpr", "checkpoint": "jaxpr"}
@@ -77,8 +82,24 @@ def _all_batched(vals, flags, size):
     return [_broadcast_to_batch(v, f, _sample_shape(v, f), size) for v, f in zip(vals, flags)]
 
 
+def _computed_once(pred):
+    """A boolean array, the same values, in a kernel of its own before it is broadcast.
+
+    XLA copies a cheap producer into each of its consumers; a predicate broadcast over a
+    larger array (the rollout's freeze select: one flag per patient over the 261 floats of
+    the carry) would then be evaluated again for every element, here the whole divergence
+    test (~80 operations; 6 % of a step at 100 patients). XLA does not copy an operation it
+    counts as expensive, such as a square root, into a consumer that reuses its elements;
+    sqrt(0) = 0 and sqrt(1) = 1 exactly, so the values are unchanged.
+    """
+    return lax.sqrt(pred.astype(jnp.float64)) > 0.5
+
+
 def _elementwise(prim, vals, flags, params, size):
     core = np.broadcast_shapes(*(_sample_shape(v, f) for v, f in zip(vals, flags)))
+    vals = [_computed_once(v) if f and v.dtype == jnp.bool_ and
+            math.prod(core) >= BROADCAST_ONCE_MIN * math.prod(_sample_shape(v, f)) else v
+            for v, f in zip(vals, flags)]
     vals = [_broadcast_to_batch(v, f, core, size) for v, f in zip(vals, flags)]
     return prim.bind(*vals, **params)
 

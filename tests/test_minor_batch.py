@@ -89,6 +89,32 @@ def test_the_interpreted_equations_keep_their_name_scopes():
     assert "outer_part" in hlo and "second_part" in hlo
 
 
+def _primitive_count(jaxpr, name):
+    from jax.extend.core import jaxprs_in_params
+
+    return sum((e.primitive.name == name) + sum(_primitive_count(sub, name) for sub in jaxprs_in_params(e.params))
+               for e in jaxpr.eqns)
+
+
+def test_a_broadcast_predicate_is_computed_once_with_the_same_values():
+    """A per-patient predicate over a larger array (as the rollout's freeze select) goes
+    through `_computed_once` (a square root of 0 or 1: XLA then evaluates it once, not per
+    element) and the values are jax.vmap's bit for bit, non-finite inputs included; a
+    predicate of its operands' own size is left alone."""
+    def freeze(x, big):
+        bad = ~jnp.all(jnp.isfinite(x)) | (jnp.max(jnp.abs(x)) > 2.0)
+        return jnp.where(bad, big, 2.0 * big), jnp.where(x > 0, x, -x)
+
+    rng = np.random.default_rng(2)
+    x, big = rng.normal(size=(5, 6)), rng.normal(size=(5, 96))
+    x[1, 2], x[3, 0], x[4, 1] = np.nan, 5.0, -np.inf
+    got, want = jax.jit(jb.vmap_minor(freeze))(x, big), jax.vmap(freeze)(x, big)
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.asarray(got[0])[[1, 3, 4]].tolist() == big[[1, 3, 4]].tolist()
+    assert _primitive_count(jax.make_jaxpr(jb.vmap_minor(freeze))(x, big).jaxpr, "sqrt") == 1
+
+
 def test_vmap_varying_passes_shared_leaves_once_and_agrees_with_vmap():
     def fn(tree):
         return jnp.sin(tree["a"]) * tree["b"].sum() + tree["c"], tree["b"] * 2.0
