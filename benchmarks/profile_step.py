@@ -20,9 +20,14 @@ slow kernels are fusions whose output elements recompute their inputs over axes 
 With `--minor` on 2026-12-18 (100 patients, one device, 256 kernels per step): brace_terms
 60 %, the J^T elimination 12 %, the M elimination 8 %, the status and freeze select 6 %
 (one f64[261, B] fusion: the flat carry's 20 buffer writes and the select, ~4 ns per
-element); the slowest kernels are the legs' (3, 6, 4, 3, 3, B) mass-matrix moments
+element: it evaluated the whole divergence test for each element; since 2026-12-20 the
+predicate is computed once, `_minor_batch._computed_once`, and the status part takes 21 us
+of ~2000 per step instead of 155); the slowest kernels are the legs' (3, 6, 4, 3, 3, B) mass-matrix moments
 (~10 kernels at 25-48 us) and one rotation-derivative fusion that evaluates sin and cos
-for each of its 27 outputs per ring (~70 us).
+for each of its 27 outputs per ring (~70 us; XLA counts sin and cos of reals as cheap and
+copies them into each consumer; left as it is, since no exact operation that XLA counts as
+expensive keeps a float in a kernel of its own: the optimization barrier is removed
+before fusion on CPU).
 With `--grad` (one rollout, 300 steps, after the cross product's written-out cotangents;
 314 XLA ops per backward step): the backward pass of brace_terms (its transposes: 190
 kernels per step, mostly pads, concatenates and small reductions over its (3, 6, 3) leg

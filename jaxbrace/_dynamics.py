@@ -24,12 +24,15 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._kinematics import leg_geometry, ring_poses
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
+
+_LOWER_RIGHT_3X3 = np.pad(np.ones((3, 3), bool), ((3, 0), (3, 0)))  # a ring block's rotational part
 
 
 def _leg_body_jacobians(brace: Brace, g):
@@ -430,8 +433,10 @@ def _brace_terms_forward(brace: Brace, q, qd):
     moment = mv(inertia_w, alpha) + _cross(omega, i_w)
     ring_bias = jnp.concatenate(
         [-brace.ring_mass[:, None] * gvec, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1)
-    ring_blocks = jnp.zeros((3, 6, 6), dtype).at[:, :3, :3].set(
-        brace.ring_mass[:, None, None] * jnp.eye(3, dtype=dtype)).at[:, 3:, 3:].set(rot_mass)
+    # m I (the brace's data) and J_l^T I_w J_l as one select of the two padded blocks: a
+    # scatter into the constant part would copy it every step
+    ring_blocks = jnp.where(_LOWER_RIGHT_3X3, jnp.pad(rot_mass, ((0, 0), (3, 0), (3, 0))),
+                            jnp.pad(brace.ring_mass[:, None, None] * jnp.eye(3, dtype=dtype), ((0, 0), (0, 3), (0, 3))))
 
     # Assemble over q: ring i (0..2) is the top of SGP i and the base of SGP i + 1.
     z6 = jnp.zeros((6, 6), dtype)
