@@ -435,8 +435,9 @@ def _brace_terms_forward(brace: Brace, q, qd):
         [-brace.ring_mass[:, None] * gvec, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1)
     # m I (the brace's data) and J_l^T I_w J_l as one select of the two padded blocks: a
     # scatter into the constant part would copy it every step
+    trans_mass = brace.ring_mass[:, None, None] * jnp.eye(3, dtype=dtype)
     ring_blocks = jnp.where(_LOWER_RIGHT_3X3, jnp.pad(rot_mass, ((0, 0), (3, 0), (3, 0))),
-                            jnp.pad(brace.ring_mass[:, None, None] * jnp.eye(3, dtype=dtype), ((0, 0), (0, 3), (0, 3))))
+                            jnp.pad(trans_mass, ((0, 0), (0, 3), (0, 3))))
 
     # Assemble over q: ring i (0..2) is the top of SGP i and the base of SGP i + 1.
     z6 = jnp.zeros((6, 6), dtype)

@@ -92,7 +92,8 @@ def test_the_interpreted_equations_keep_their_name_scopes():
 def _primitive_count(jaxpr, name):
     from jax.extend.core import jaxprs_in_params
 
-    return sum((e.primitive.name == name) + sum(_primitive_count(sub, name) for sub in jaxprs_in_params(e.params))
+    return sum((e.primitive.name == name)
+               + sum(_primitive_count(sub, name) for sub in jaxprs_in_params(e.params))
                for e in jaxpr.eqns)
 
 
