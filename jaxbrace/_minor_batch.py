@@ -5,9 +5,10 @@
 as `jax.vmap(fn)` (to round-off: sums fuse in another order) by evaluating fn's jaxpr
 with a trailing batch axis on every batched value; the model code is not rewritten, only
 this interpreter knows the layout. Rules (a batched value of sample shape s is s + (B,)):
-  elementwise operations: unbatched operands broadcast to s + (B,); a batched predicate
-  broadcast over BROADCAST_ONCE_MIN or more times its size is first computed in a kernel
-  of its own (`_computed_once`: XLA would evaluate it again for every element);
+  elementwise operations: unbatched operands broadcast to s + (B,);
+  a batched predicate broadcast (by an elementwise operation or broadcast_in_dim) over
+  BROADCAST_ONCE_MIN or more times its size is first computed in a kernel of its own
+  (`_computed_once`: XLA would evaluate it again for every element);
   broadcast, reshape, squeeze, slice, pad, transpose, reductions, argmax/argmin: the same
   operation with the batch axis appended to their parameters;
   concatenate and stack: each operand written into a zero buffer (dynamic_update_slice):
@@ -49,7 +50,7 @@ _REDUCTIONS = frozenset("reduce_sum reduce_max reduce_min reduce_prod reduce_and
 _UNROLLED_REDUCTIONS = {"reduce_sum": lax.add, "reduce_max": lax.max, "reduce_min": lax.min,
                         "reduce_prod": lax.mul, "reduce_and": lax.bitwise_and, "reduce_or": lax.bitwise_or}
 UNROLL_REDUCTION_MAX = 32  # reductions over at most this many elements become fused adds
-BROADCAST_ONCE_MIN = 16  # a batched predicate broadcast to this many times its size: `_computed_once`
+BROADCAST_ONCE_MIN = 16  # a batched predicate spread over this many times its size: _computed_once
 _INLINED = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
             "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
             "remat": "jaxpr", "checkpoint": "jaxpr"}
@@ -95,12 +96,19 @@ def _computed_once(pred):
     return lax.sqrt(pred.astype(jnp.float64)) > 0.5
 
 
+def _once_if_spread(x, batched: bool, sample_shape):
+    """x, through `_computed_once` if it is a batched predicate about to be broadcast to
+    sample_shape, BROADCAST_ONCE_MIN or more times its own size."""
+    if batched and x.dtype == jnp.bool_ and (
+            math.prod(sample_shape) >= BROADCAST_ONCE_MIN * math.prod(_sample_shape(x, batched))):
+        return _computed_once(x)
+    return x
+
+
 def _elementwise(prim, vals, flags, params, size):
     core = np.broadcast_shapes(*(_sample_shape(v, f) for v, f in zip(vals, flags)))
-    vals = [_computed_once(v) if f and v.dtype == jnp.bool_ and
-            math.prod(core) >= BROADCAST_ONCE_MIN * math.prod(_sample_shape(v, f)) else v
+    vals = [_broadcast_to_batch(_once_if_spread(v, f, core), f, core, size)
             for v, f in zip(vals, flags)]
-    vals = [_broadcast_to_batch(v, f, core, size) for v, f in zip(vals, flags)]
     return prim.bind(*vals, **params)
 
 
@@ -202,6 +210,7 @@ def _rule(prim, vals, flags, params, size):
         return _elementwise(prim, vals, flags, params, size)
     if name == "broadcast_in_dim" and len(vals) == 1:
         shape = tuple(params["shape"])
+        x = _once_if_spread(x, flags[0], shape)
         return prim.bind(x, **{**params, "shape": shape + (size,),
                                "broadcast_dimensions": tuple(params["broadcast_dimensions"]) + (len(shape),)})
     if name == "reshape" and len(vals) == 1 and params.get("dimensions") is None:

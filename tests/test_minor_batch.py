@@ -7,6 +7,7 @@ import pytest
 
 import jaxbrace as jb
 from jaxbrace._dynamics import brace_terms
+from jaxbrace.experiments.bench import traced_equations
 
 
 def _close(a, b, rtol=1e-12, atol=1e-14):
@@ -89,14 +90,6 @@ def test_the_interpreted_equations_keep_their_name_scopes():
     assert "outer_part" in hlo and "second_part" in hlo
 
 
-def _primitive_count(jaxpr, name):
-    from jax.extend.core import jaxprs_in_params
-
-    return sum((e.primitive.name == name)
-               + sum(_primitive_count(sub, name) for sub in jaxprs_in_params(e.params))
-               for e in jaxpr.eqns)
-
-
 def test_a_broadcast_predicate_is_computed_once_with_the_same_values():
     """A per-patient predicate over a larger array (as the rollout's freeze select) goes
     through `_computed_once` (a square root of 0 or 1: XLA then evaluates it once, not per
@@ -113,7 +106,7 @@ def test_a_broadcast_predicate_is_computed_once_with_the_same_values():
     for a, b in zip(got, want):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert np.asarray(got[0])[[1, 3, 4]].tolist() == big[[1, 3, 4]].tolist()
-    assert _primitive_count(jax.make_jaxpr(jb.vmap_minor(freeze))(x, big).jaxpr, "sqrt") == 1
+    assert traced_equations(jax.make_jaxpr(jb.vmap_minor(freeze))(x, big).jaxpr, "sqrt") == 1
 
 
 def test_vmap_varying_passes_shared_leaves_once_and_agrees_with_vmap():

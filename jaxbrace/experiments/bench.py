@@ -172,12 +172,15 @@ def _emitters(make_jitted, arg, compiled, compile_s, n_per_call, pairs, fast_com
                 run_time_older_over_default=ratio)
 
 
-def traced_equations(jaxpr) -> int:
+def traced_equations(jaxpr, primitive: str | None = None) -> int:
     """Equations of a jaxpr, those of the jaxprs inside its equations (loop bodies, calls,
-    custom rules) included: what JAX's transformations and lowering walk."""
+    custom rules) included: what JAX's transformations and lowering walk. primitive: count
+    only the equations of this primitive (e.g. "sqrt")."""
     from jax.extend.core import jaxprs_in_params
 
-    return sum(1 + sum(traced_equations(sub) for sub in jaxprs_in_params(e.params)) for e in jaxpr.eqns)
+    return sum((primitive is None or e.primitive.name == primitive)
+               + sum(traced_equations(sub, primitive) for sub in jaxprs_in_params(e.params))
+               for e in jaxpr.eqns)
 
 
 def _fresh_trace_and_lower(make_jitted, arg) -> dict:
