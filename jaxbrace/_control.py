@@ -43,6 +43,7 @@ import jax
 import jax.numpy as jnp
 
 from ._eom import DynamicsTerms, actuator_forces_from_terms, dynamics_terms
+from ._layout_hints import reread
 from ._rls import RLSParams, RLSState, rls_init, rls_update
 from ._sensors import Signals
 from ._trajectory import Reference, cubic_trajectory
@@ -120,7 +121,7 @@ def idc_generalized_force(params: ControllerParams, mass, bias, q, qd, q_ref, qd
     `bias` is C qd + G at (q, qd); `wrench_feedforward` the measured torso wrench (18,).
     """
     command = qdd_ref + params.idc_kd * (qd_ref - qd) + params.idc_kp * (q_ref - q)
-    return mass @ command + bias + wrench_feedforward
+    return mass @ reread(command) + bias + wrench_feedforward
 
 
 ACCELERATION_SOURCES = ("model", "difference")

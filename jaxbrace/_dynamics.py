@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._kinematics import leg_geometry, ring_poses
+from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
 from ._rotation import left_jacobian, rotation_matrix, skew
@@ -275,7 +276,7 @@ def _leg_pair_blocks(alpha, beta, arm_x, arm_y, s, jl_x, jl_y):
 def _leg_pair_moments(alpha, beta, arm_x, arm_y, s):
     """The four 3 x 3 moments (tl, tr, bl, br), each (n, 3, 3), of `_leg_pair_blocks`."""
     eye = jnp.eye(3, dtype=s.dtype)
-    m_x, m_y = _cross(arm_x, s), _cross(arm_y, s)
+    m_x, m_y = reread(_cross(arm_x, s)), reread(_cross(arm_y, s))
     a, b = alpha[..., None, None], beta[..., None, None]
     dot = jnp.sum(arm_x * arm_y, axis=-1)[..., None, None]
     per_leg = jnp.stack([
@@ -300,6 +301,7 @@ def _blocks_of_moments(moments, jl_x, jl_y):
 def _point_force_load(force, arm, jl):
     """Generalised force (n, 6) on each ring of point forces (n, 6, 3) at its arms (n, 6, 3):
     sum over the legs of jx^T f = [sum f; J_l^T sum arm x f]; and sum arm x f (n, 3)."""
+    force = reread(force)  # read by the sum and by the cross product
     total, moment = jnp.moveaxis(jnp.sum(jnp.stack([force, _cross(arm, force)], axis=2), axis=1), 1, 0)
     return jnp.concatenate([total, mv(jnp.swapaxes(jl, -1, -2), moment)], axis=-1), moment
 
@@ -343,9 +345,10 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
 def _ring_kinematics(thetas, theta_dot):
     """Rotations, left Jacobians J_l (3, 3, 3), w = J_l dtheta/dt and alpha = dJ_l/dt dtheta/dt
     (3, 3) of the three moving rings."""
-    rot = rotation_matrix(thetas)  # (3, 3, 3) rings B, C, D
+    rot = reread(rotation_matrix(thetas))  # (3, 3, 3) rings B, C, D
     jl, jl_dot = jax.jvp(left_jacobian, (thetas,), (theta_dot,))
-    return rot, jl, mv(jl, theta_dot), mv(jl_dot, theta_dot)
+    jl = reread(jl)
+    return rot, jl, reread(mv(jl, theta_dot)), reread(mv(jl_dot, theta_dot))
 
 
 def _leg_kinematics(brace: Brace, d, dd, aa, ab):
@@ -395,8 +398,8 @@ def _brace_terms_forward(brace: Brace, q, qd):
     omega4 = jnp.concatenate([zero3, omega])
     alpha4 = jnp.concatenate([zero3, alpha])
     rot4 = jnp.concatenate([jnp.eye(3, dtype=dtype)[None], rot])
-    arm_a = mv(rot4[:3, None], brace.lower_points)  # (3, 6, 3)
-    arm_b = mv(rot4[1:, None], brace.upper_points)
+    arm_a = reread(mv(rot4[:3, None], brace.lower_points))  # (3, 6, 3)
+    arm_b = reread(mv(rot4[1:, None], brace.upper_points))
 
     def point_motion(arm, k):
         w, al = omega4[k][:, None], alpha4[k][:, None]

@@ -28,6 +28,8 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 from jax.custom_derivatives import SymbolicZero
 
+from ._layout_hints import reread
+
 
 def _eliminate(a, b, pivoting: bool):
     """x (n, k) with a x = b (n, k): elimination of the augmented [a | b], then back substitution.
@@ -317,7 +319,7 @@ def gauss_jordan(a, b, pivoting: bool = True):
         if pivoting and j < n - 1:
             candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
             pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
-            row_p = mv(jnp.swapaxes(m, -1, -2), pick)  # the picked row
+            row_p = reread(mv(jnp.swapaxes(m, -1, -2), pick))  # the picked row
             m = m + (e_j - pick)[..., :, None] * (row_p[..., None, :] - m[..., j:j + 1, :])
         pivot_row = m[..., j:j + 1, :] / m[..., j:j + 1, j:j + 1]  # (..., 1, n + k)
         # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.

@@ -11,12 +11,14 @@ this interpreter knows the layout. Rules (a batched value of sample shape s is s
   (`_computed_once`: XLA would evaluate it again for every element);
   broadcast, reshape, squeeze, slice, pad, transpose, reductions, argmax/argmin: the same
   operation with the batch axis appended to their parameters;
-  sin and cos: divided by x * 0 + 1 (`_kept_once`, exact), so that XLA computes them once
-  instead of in every consumer;
+  sin and cos, and the values the model marks with `_layout_hints.reread`: divided by
+  exactly 1 (`_kept_in_a_kernel`), so that XLA computes them once instead of in every
+  consumer (it copies cheap producers into each read of their elements);
   concatenate and stack: each operand written into a zero buffer (dynamic_update_slice):
   XLA's concatenate kernels along a non-minor axis do not vectorise; a stack or
-  concatenate only reduced over other axes (the legs' moments) is never written: its
-  operands are reduced one by one and those results joined (`_deferred_joins`);
+  concatenate only reduced over other axes (the legs' moments, the point forces' [f, arm x f])
+  is never written: its operands are reduced one by one and those results joined
+  (`_deferred_joins`; an operand read elsewhere too only if it is a `reread` value);
   reductions over at most UNROLL_REDUCTION_MAX elements and dot_general: products and sums
   of slices in index order (XLA sends a reduce over a non-minor axis to YNNPACK kernels,
   ~10x slower here);
@@ -42,6 +44,7 @@ from jax._src import source_info_util  # name scopes of the interpreted equation
 from jax.extend import core as jcore
 
 from ._devices import shard_batch
+from ._layout_hints import REREAD
 
 _ELEMENTWISE = frozenset("""
     abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy
@@ -55,7 +58,7 @@ _REDUCTIONS = frozenset("reduce_sum reduce_max reduce_min reduce_prod reduce_and
 _UNROLLED_REDUCTIONS = {"reduce_sum": lax.add, "reduce_max": lax.max, "reduce_min": lax.min,
                         "reduce_prod": lax.mul, "reduce_and": lax.bitwise_and, "reduce_or": lax.bitwise_or}
 UNROLL_REDUCTION_MAX = 32  # reductions over at most this many elements become fused adds
-_COPIED_BY_XLA = frozenset(("sin", "cos"))  # costly, counted cheap by XLA's fusion: `_kept_once`
+_COPIED_BY_XLA = frozenset(("sin", "cos"))  # costly, counted cheap by XLA's fusion: `_kept_in_a_kernel`
 BROADCAST_ONCE_MIN = 16  # a batched predicate spread over this many times its size: _computed_once
 _INLINED = {"jit": "jaxpr", "pjit": "jaxpr", "closed_call": "call_jaxpr", "core_call": "call_jaxpr",
             "custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr",
@@ -111,16 +114,18 @@ def _once_if_spread(x, batched: bool, sample_shape):
     return x
 
 
-def _kept_once(y, x):
-    """y = sin(x) or cos(x), the same values, in a kernel of its own: divided by x * 0 + 1.
+def _kept_in_a_kernel(x):
+    """x, the same values, computed in a kernel of its own: divided by exactly 1.
 
-    XLA's fusion counts sin and cos as cheap and copies them into every consumer, so the
-    rotations' sin and cos were evaluated again for each of the 27 entries per ring they
-    feed (the slowest kernel of a vmap_minor step); a division it counts as expensive and
-    keeps in a kernel of its own. x * 0 + 1 is exactly 1 for a finite x, and sin and cos
-    of a non-finite x are NaN either way (XLA does not fold x * 0 for floats).
+    XLA's fusion counts multiply-adds, sin and cos as cheap and copies such a producer into
+    every consumer, so a consumer that reads each of x's elements several times computes
+    them again each time (the rotations' sin and cos were evaluated for each of the 27
+    entries per ring they feed; a picked row of the pivoting for each entry it updates).
+    A division it counts as expensive and keeps in a kernel of its own. The divisor
+    (x != x) * 0 + 1 is exactly 1 for every x, NaN and inf included (0 or 1, times 0, plus
+    1), and XLA folds neither x != x nor a float times 0.
     """
-    return y / (x * 0.0 + 1.0)
+    return x / ((x != x).astype(x.dtype) * 0.0 + 1.0)
 
 
 def _elementwise(prim, vals, flags, params, size):
@@ -129,7 +134,7 @@ def _elementwise(prim, vals, flags, params, size):
             for v, f in zip(vals, flags)]
     out = prim.bind(*vals, **params)
     if prim.name in _COPIED_BY_XLA and flags[0] and jnp.issubdtype(out.dtype, jnp.floating):
-        return _kept_once(out, vals[0])
+        return _kept_in_a_kernel(out)
     return out
 
 
@@ -241,14 +246,21 @@ def _unrolled_reduce_of_join(join, axes, combine, size):
     return _joined(name, reduced, [True] * len(reduced), {_JOIN_AXIS[name]: joined_axis}, size)
 
 
+def _is_reread(eqn):
+    """Whether eqn is a `_layout_hints.reread` call."""
+    return eqn.primitive.name in ("jit", "pjit") and eqn.params.get("name") == REREAD
+
+
 def _deferred_joins(jaxpr):
     """The stack / concatenate equations of jaxpr that `_eval` leaves unevaluated: those
     whose one consumer is an unrolled reduction over other axes and whose operands have no
-    other consumer, so that reducing the operands one by one (`_unrolled_reduce_of_join`)
-    computes nothing twice. -> the set of their output variables."""
+    other consumer or are `reread` values (computed in a kernel of their own), so that
+    reducing the operands one by one (`_unrolled_reduce_of_join`) computes nothing twice.
+    -> the set of their output variables."""
     uses = collections.Counter(v for e in jaxpr.eqns for v in e.invars if isinstance(v, jcore.Var))
     uses.update(v for v in jaxpr.outvars if isinstance(v, jcore.Var))
     consumer = {v: e for e in jaxpr.eqns for v in e.invars if isinstance(v, jcore.Var) and uses[v] == 1}
+    kept = {e.outvars[0] for e in jaxpr.eqns if _is_reread(e)}  # computed once: may be read again
     deferred = set()
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
@@ -260,7 +272,7 @@ def _deferred_joins(jaxpr):
         axes, shape = reduction.params["axes"], eqn.outvars[0].aval.shape
         axis = eqn.params[_JOIN_AXIS[name]]
         if (axis not in axes and math.prod(shape[a] for a in axes) <= UNROLL_REDUCTION_MAX
-                and all(uses[v] == 1 for v in eqn.invars if isinstance(v, jcore.Var))):
+                and all(uses[v] == 1 or v in kept for v in eqn.invars if isinstance(v, jcore.Var))):
             deferred.add(eqn.outvars[0])
     return deferred
 
@@ -333,7 +345,11 @@ def _equation(eqn, vals, in_flags, size):
     if prim.name in _INLINED and _INLINED[prim.name] in params:
         inner = params[_INLINED[prim.name]]
         inner_jaxpr, inner_consts = (inner.jaxpr, inner.consts) if hasattr(inner, "consts") else (inner, ())
-        return _eval(inner_jaxpr, inner_consts, vals, in_flags, size)
+        outs, out_flags = _eval(inner_jaxpr, inner_consts, vals, in_flags, size)
+        if _is_reread(eqn):
+            outs = [_kept_in_a_kernel(o) if f and jnp.issubdtype(o.dtype, jnp.floating) else o
+                    for o, f in zip(outs, out_flags)]
+        return outs, out_flags
     if prim.name == "custom_linear_solve":
         outs = _linear_solve(vals, in_flags, params, size)
     elif prim.name == "scan":

@@ -7,6 +7,7 @@ import pytest
 
 import jaxbrace as jb
 from jaxbrace._dynamics import brace_terms
+from jaxbrace._layout_hints import reread
 from jaxbrace.experiments.bench import traced_equations
 
 
@@ -110,8 +111,8 @@ def test_a_broadcast_predicate_is_computed_once_with_the_same_values():
 
 
 def test_sin_and_cos_are_kept_in_a_kernel_of_their_own_with_the_same_values():
-    """Batched sin and cos go through `_kept_once` (a division by x * 0 + 1, which XLA does
-    not copy into each consumer as it does sin and cos): jax.vmap's values bit for bit,
+    """Batched sin and cos go through `_kept_in_a_kernel` (a division by exactly 1, which XLA
+    does not copy into each consumer as it does sin and cos): jax.vmap's values bit for bit,
     non-finite inputs included; an unbatched sin is left alone."""
     def rotation_like(theta, c):
         t = jnp.sqrt(jnp.sum(theta * theta))
@@ -126,6 +127,37 @@ def test_sin_and_cos_are_kept_in_a_kernel_of_their_own_with_the_same_values():
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert traced_equations(jax.make_jaxpr(jb.vmap_minor(rotation_like, in_axes=(0, None)))(theta, c).jaxpr,
                             "div") == 2
+
+
+def _picked_row_update(m, pick):
+    """m (6, 7) with every row moved towards the row that pick (6,) selects: the picked row,
+    a cheap product, is read at every element of the update."""
+    row = reread(pick @ m)
+    return m + pick[:, None] * (row[None, :] - m) + row[None, :] * m[:, :1]
+
+
+def test_reread_is_the_identity_and_vmap_minor_keeps_it_in_a_kernel_of_its_own():
+    """`reread` changes no value: the same compiled program as without it (one rollout, jax.vmap)
+    and, under vmap_minor, one division by exactly 1 more in the jaxpr (its own kernel) and
+    jax.vmap's values bit for bit, non-finite entries included."""
+    def plain(m, pick):
+        row = pick @ m
+        return m + pick[:, None] * (row[None, :] - m) + row[None, :] * m[:, :1]
+
+    rng = np.random.default_rng(5)
+    m, pick = rng.normal(size=(4, 6, 7)), np.eye(6)[[0, 3, 5, 2]]
+    m[1, 0, 2], m[2, 4, 4] = np.nan, np.inf
+    for batching in (lambda f: f, jax.vmap):
+        arg = (m[0], pick[0]) if batching(plain) is plain else (m, pick)
+        compiled = [jax.jit(batching(f)).lower(*arg).compile().as_text() for f in (plain, _picked_row_update)]
+        ops = [[line.split("=")[1].split("(")[0].split()[-1] for line in text.splitlines()
+                if " = " in line and "metadata" in line] for text in compiled]
+        assert ops[0] == ops[1]
+    got, want = jax.jit(jb.vmap_minor(_picked_row_update))(m, pick), jax.vmap(plain)(m, pick)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    divisions = [traced_equations(jax.make_jaxpr(jb.vmap_minor(f))(m, pick).jaxpr, "div")
+                 for f in (plain, _picked_row_update)]
+    assert divisions == [0, 1]
 
 
 def test_a_sum_over_a_stack_reduces_its_operands_without_writing_the_stack():
@@ -144,6 +176,15 @@ def test_a_sum_over_a_stack_reduces_its_operands_without_writing_the_stack():
     written = [e.outvars[0].aval.shape for e in jaxpr.eqns if e.primitive.name == "dynamic_update_slice"]
     assert (4, 3, 6, 3, 5) not in written  # the first stack, never written
     assert (4, 2, 6, 3, 5) in written  # the second: x also feeds x * y
+    def kept(a, x, y):  # ... unless that operand is computed once (`reread`)
+        r = reread(x * a[..., None])
+        return jnp.sum(jnp.stack([r, r * y], axis=1), axis=0)
+
+    jaxpr = jax.make_jaxpr(jb.vmap_minor(kept))(a, x, y).jaxpr
+    assert (4, 2, 6, 3, 5) not in [e.outvars[0].aval.shape for e in jaxpr.eqns
+                                   if e.primitive.name == "dynamic_update_slice"]
+    np.testing.assert_allclose(np.asarray(jax.jit(jb.vmap_minor(kept))(a, x, y)),
+                               np.asarray(jax.vmap(kept)(a, x, y)), rtol=1e-13, atol=1e-14)
     want = jax.vmap(moments)(a, x, y)
     for got in (jb.vmap_minor(moments)(a, x, y), jax.jit(jb.vmap_minor(moments))(a, x, y)):
         for g, w in zip(got, want):
