@@ -27,11 +27,17 @@ of ~2000 per step instead of 155); the slowest kernels were the legs' (3, 6, 4, 
 and cos for each of its 27 outputs per ring (~70 us; XLA counts sin and cos of reals as cheap and
 copies them into each consumer; the optimization barrier is removed before fusion on CPU).
 Since 2026-12-20 the moments are summed without writing the per-leg blocks
-(`_minor_batch._deferred_joins`) and sin and cos are divided by x * 0 + 1 (`_kept_once`: exact,
-and a division XLA does not copy): no (3, 6, 4, 3, 3, B) kernel is left, brace_terms ~55 % of a
+(`_minor_batch._deferred_joins`) and sin and cos are divided by exactly 1 (`_kept_in_a_kernel`:
+a division XLA does not copy): no (3, 6, 4, 3, 3, B) kernel is left, brace_terms ~55 % of a
 step (100 patients, 135 kernels), the J^T elimination ~15 %, the M elimination ~10 %; the
 slowest kernels are the elimination's (3, 6, 13, B) row updates, the controller's M qdd
 product (18, 18, B) and the moments' sums (3, 4, 3, 3, B).
+Later on 2026-12-20 (200 patients) the row updates took ~72 us each: each element computed
+the picked row (6 multiply-adds) again for each of the three entries of the swapped matrix it
+reads. With the picked row and the other values such kernels reread marked
+(`_layout_hints.reread`, kept in kernels of their own by vmap_minor) they take ~45 us, the
+J^T elimination 463 -> ~350-400 us per step; the slowest kernels left are the moments' joins
+(3, 4, 3, 3, B), the point forces (3, 6, 3, B) and the row updates, each 40-60 us.
 With `--grad` (one rollout, 300 steps, after the cross product's written-out cotangents;
 314 XLA ops per backward step): the backward pass of brace_terms (its transposes: 190
 kernels per step, mostly pads, concatenates and small reductions over its (3, 6, 3) leg

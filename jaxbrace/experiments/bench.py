@@ -736,6 +736,15 @@ def _minor_sentence(res) -> str:
     return f"its batches below take {each} of `jax.vmap`'s wall time"
 
 
+def _batched_target_sentence(res) -> str:
+    """Whether this run's best batch of 1000 patients meets its target (README)."""
+    met = [t["met"] for t in res["targets"] if t["target"].startswith("batched")]
+    if not met or met[0] is None:
+        return "the batched target was not measured in this run"
+    return ("with it the batch of 1000 meets its target in this run" if met[0]
+            else "the batch of 1000 still misses its target in this run")
+
+
 def _readme(res):
     s, lim, g = res["single"], res["limit"], res["gradients"]
     checkpointed = g["modes"].get("reverse, checkpointed", {})
@@ -791,10 +800,11 @@ def _readme(res):
         "of a batched step, the two block eliminations about 25 %; "
         "`python benchmarks/batch_minor_probe.py` times the hottest kernel written with the "
         "batch as the last axis; `jb.vmap_minor` runs the whole step that way, by evaluating its "
-        f"jaxpr with a trailing batch axis: {_minor_sentence(res)}; the "
-        "since 2026-12-20 it sums the legs' mass-matrix moments without writing their per-leg "
-        "blocks and keeps sin and cos in kernels of their own, and still "
-        "the layout alone does not reach the target). Reverse mode adds a backward step: checkpointed, the "
+        f"jaxpr with a trailing batch axis: {_minor_sentence(res)}; since 2026-12-20 it sums "
+        "the legs' mass-matrix moments and point forces without writing their per-leg arrays and "
+        "computes the values that a kernel reads several times per element (sin and cos, the "
+        "pivoting's picked row, the arms and rotations: `_layout_hints.reread`) in kernels of "
+        f"their own; {_batched_target_sentence(res)}). Reverse mode adds a backward step: checkpointed, the "
         f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
