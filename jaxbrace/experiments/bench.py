@@ -453,8 +453,10 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
             return [np.asarray(o) for o in outs]
 
         done = len(chunks) * chunk
+        # vmap_minor's batches, the ones the batched targets read, three times whatever
+        # their size (a few s each), so that their ratio comes with a range
         walls, ratio = _bracketed(run_all, done * n_steps, mujoco_euler, nm,
-                                  repeats=1 if n_pat * n_steps > 2e6 else 3)
+                                  repeats=3 if batching == "vmap_minor" or n_pat * n_steps <= 2e6 else 1)
         wall = float(np.median(walls))
         entry = dict(patients=done, n_steps=n_steps, chunk=chunk, batching=batching, compile_s=comp_s,
                      wall_s=wall, patient_steps_per_s=done * n_steps / wall,
