@@ -34,9 +34,9 @@ Tried on 2026-12-18 (evening; scratch A/B of two vmap_minor variants compiled in
   operand (the legs' (3, 6, 4, 3, 3, B) moments never materialised): 1.49x slower: XLA
   then fuses the cross products into every one of the sums' slices and recomputes them
   (75 ns per output element in the profile). Since 2026-12-20 in the library restricted to
-  joins whose operands have no other consumer (`_minor_batch._deferred_joins`: the moments,
-  not the point forces' [f, arm x f], whose f also feeds the cross product): 0.84x at 1000
-  patients, 0.86x at 200;
+  joins whose operands have no other consumer (`_minor_batch._deferred_joins`: the moments):
+  0.84x at 1000 patients, 0.86x at 200; later that day also joins whose operands read
+  elsewhere are `_layout_hints.reread` values, computed once (the point forces' [f, arm x f]);
   the freeze select pushed into the flat carry's 20 parts: 0.98-1.01x (no gain).
 Also measured (same day, scratch): XLA's YNNPACK fusions off
 (`--xla_cpu_experimental_ynn_fusion_type=`, an empty list) for the plain vmapped

@@ -9,17 +9,11 @@ its own: XLA's fusion copies a cheap producer (multiply-adds) into each read. El
 
 import jax
 
-REREAD = "reread"  # the name of the call `vmap_minor` recognises
 
-
-def _identity(x):
+@jax.jit
+def reread(x):
+    """x, unchanged (see the module docstring)."""
     return x
 
 
-_identity.__name__ = REREAD
-_reread = jax.jit(_identity)
-
-
-def reread(x):
-    """x, unchanged (see the module docstring)."""
-    return _reread(x)
+REREAD = reread.__name__  # the name of the call, which `vmap_minor` recognises

@@ -1,5 +1,7 @@
 """`jb.vmap_minor` computes what `jax.vmap` computes (the batch as the minor axis inside)."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -129,10 +131,10 @@ def test_sin_and_cos_are_kept_in_a_kernel_of_their_own_with_the_same_values():
                             "div") == 2
 
 
-def _picked_row_update(m, pick):
+def _picked_row_update(m, pick, hint=lambda x: x):
     """m (6, 7) with every row moved towards the row that pick (6,) selects: the picked row,
-    a cheap product, is read at every element of the update."""
-    row = reread(pick @ m)
+    a cheap product, is read at every element of the update (through `hint`)."""
+    row = hint(pick @ m)
     return m + pick[:, None] * (row[None, :] - m) + row[None, :] * m[:, :1]
 
 
@@ -140,23 +142,19 @@ def test_reread_is_the_identity_and_vmap_minor_keeps_it_in_a_kernel_of_its_own()
     """`reread` changes no value: the same compiled program as without it (one rollout, jax.vmap)
     and, under vmap_minor, one division by exactly 1 more in the jaxpr (its own kernel) and
     jax.vmap's values bit for bit, non-finite entries included."""
-    def plain(m, pick):
-        row = pick @ m
-        return m + pick[:, None] * (row[None, :] - m) + row[None, :] * m[:, :1]
-
+    plain, hinted = _picked_row_update, functools.partial(_picked_row_update, hint=reread)
     rng = np.random.default_rng(5)
     m, pick = rng.normal(size=(4, 6, 7)), np.eye(6)[[0, 3, 5, 2]]
     m[1, 0, 2], m[2, 4, 4] = np.nan, np.inf
-    for batching in (lambda f: f, jax.vmap):
-        arg = (m[0], pick[0]) if batching(plain) is plain else (m, pick)
-        compiled = [jax.jit(batching(f)).lower(*arg).compile().as_text() for f in (plain, _picked_row_update)]
+    for batching, arg in ((lambda f: f, (m[0], pick[0])), (jax.vmap, (m, pick))):
+        compiled = [jax.jit(batching(f)).lower(*arg).compile().as_text() for f in (plain, hinted)]
         ops = [[line.split("=")[1].split("(")[0].split()[-1] for line in text.splitlines()
                 if " = " in line and "metadata" in line] for text in compiled]
         assert ops[0] == ops[1]
-    got, want = jax.jit(jb.vmap_minor(_picked_row_update))(m, pick), jax.vmap(plain)(m, pick)
+    got, want = jax.jit(jb.vmap_minor(hinted))(m, pick), jax.vmap(plain)(m, pick)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     divisions = [traced_equations(jax.make_jaxpr(jb.vmap_minor(f))(m, pick).jaxpr, "div")
-                 for f in (plain, _picked_row_update)]
+                 for f in (plain, hinted)]
     assert divisions == [0, 1]
 
 
