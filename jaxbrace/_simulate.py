@@ -322,7 +322,7 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
         return jax.lax.scan(step, carry, (ks, noise))
 
-    n, size = scenario.n_steps, _noise_block(scenario.n_steps)
+    n, size = scenario.n_steps, _noise_block(scenario.n_steps, scenario.remat)
     _, traj = jax.lax.scan(block, (rest0, carry0.status), jnp.arange(n).reshape(n // size, size))
     traj = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), traj)
     # a plain (n, ...) record to every consumer: otherwise XLA may fuse the (blocks, block)
@@ -350,12 +350,24 @@ def _ravel(tree):
     return flat, unravel
 
 
-NOISE_BLOCK_MAX = 100  # periods whose sensor draws are made in one call (memory: 0.5 kB each)
+# Periods whose sensor draws are made in one call (memory: 0.43 kB each, per patient). The
+# draws are XLA loops of small integer kernels (threefry: 5 calls, each a loop of 5 trips),
+# run once per block: from blocks of 100 periods to 500 the single step went from 163.6 to
+# 159.9 XLA operations (NPIC, 2026-12-21; alternating in one process, 4000 steps: 0.952x the
+# wall time; 200 patients through vmap_minor: 0.949x). The values do not depend on the block
+# (tests/test_sensors.py), but in reverse mode the gradient's partial sums follow the blocks:
+# a checkpointed rollout (Scenario.remat: the tuning and identification gradients) keeps
+# blocks of at most 100, so that its gradients keep their summation order (with 500 they
+# moved by round-off and ran no faster).
+NOISE_BLOCK_MAX = 500
+NOISE_BLOCK_MAX_REMAT = 100
 
 
-def _noise_block(n_steps: int) -> int:
-    """The block length: the largest divisor of n_steps up to NOISE_BLOCK_MAX (static)."""
-    return max(b for b in range(1, min(n_steps, NOISE_BLOCK_MAX) + 1) if n_steps % b == 0)
+def _noise_block(n_steps: int, remat: bool = False) -> int:
+    """The block length: the largest divisor of n_steps up to NOISE_BLOCK_MAX
+    (NOISE_BLOCK_MAX_REMAT for a checkpointed rollout; static)."""
+    most = NOISE_BLOCK_MAX_REMAT if remat else NOISE_BLOCK_MAX
+    return max(b for b in range(1, min(n_steps, most) + 1) if n_steps % b == 0)
 
 
 def simulate(params: SimParams, scenario: Scenario):

@@ -157,6 +157,29 @@ def test_fe_torso_closed_loop_runs_and_measures_the_pads():
     np.testing.assert_allclose(np.asarray(tr.force), -pads_x, rtol=1e-12, atol=1e-12)
 
 
+def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
+    """simulate draws the sensors' noise in blocks of periods (`_simulate.NOISE_BLOCK_MAX`, a
+    speed setting): with every channel noisy and dropping out, a rollout drawn one period
+    at a time and one drawn in a single block give the same trajectory, bit for bit."""
+    from jaxbrace import _simulate
+
+    noisy = jb.ideal_channel()._replace(noise_std=jnp.full(18, 2e-4), dropout=jnp.asarray(0.1))
+    p = params._replace(sensors=jb.SensorParams(noisy, noisy, noisy._replace(noise_std=jnp.full(18, 0.5))))
+    sc = BASE._replace(controller="npic", n_steps=24, sensors=jb.SensorLayout(exact_state=False))
+    trajectories = []
+    for most in (1, 24):  # 24 blocks of one period; one block of 24
+        monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", most)
+        assert _simulate._noise_block(sc.n_steps) == most
+        # a new function each time: JAX caches traces per function, and the block is read when tracing
+        fresh = jax.jit(lambda p, sc: _simulate.simulate_trajectory.__wrapped__(p, sc), static_argnames="sc")
+        trajectories.append(fresh(p, sc))
+    assert np.any(np.asarray(trajectories[0].force) != 0.0)
+    for a, b in zip(*(jax.tree.leaves(t) for t in trajectories)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # a checkpointed rollout keeps blocks of at most NOISE_BLOCK_MAX_REMAT (its gradients sum per block)
+    assert _simulate._noise_block(4000, remat=True) == _simulate.NOISE_BLOCK_MAX_REMAT == 100
+
+
 def test_block_drawn_sensor_noise_equals_per_period_draws():
     """simulate draws a block of periods' noise at once (vmap); it must be the numbers
     that one call per period gives (run_closed_loop), bit for bit."""
