@@ -354,11 +354,12 @@ def _ravel(tree):
 # draws are XLA loops of small integer kernels (threefry: 5 calls, each a loop of 5 trips),
 # run once per block: from blocks of 100 periods to 500 the single step went from 163.6 to
 # 159.9 XLA operations (NPIC, 2026-12-21; alternating in one process, 4000 steps: 0.952x the
-# wall time; 200 patients through vmap_minor: 0.949x). The values do not depend on the block
-# (tests/test_sensors.py), but in reverse mode the gradient's partial sums follow the blocks:
-# a checkpointed rollout (Scenario.remat: the tuning and identification gradients) keeps
-# blocks of at most 100, so that its gradients keep their summation order (with 500 they
-# moved by round-off and ran no faster).
+# wall time; 200 patients through vmap_minor: 0.949x). With XLA's default compiler settings
+# (the command line's) the values do not depend on the block, bit for bit; with the older
+# emitter at -O0 (the test suite's) its last bits may (tests/test_sensors.py). In reverse
+# mode the gradient's partial sums follow the blocks: a checkpointed rollout (Scenario.remat:
+# the tuning and identification gradients) keeps blocks of at most 100, so that its gradients
+# keep their summation order (with 500 they moved by round-off and ran no faster).
 NOISE_BLOCK_MAX = 500
 NOISE_BLOCK_MAX_REMAT = 100
 

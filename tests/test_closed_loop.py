@@ -114,13 +114,20 @@ def test_gradient_wrt_npic_gains_matches_central_differences(params):
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
 
 
-def test_checkpointed_rollout_computes_the_same_trajectory(params):
+def test_checkpointed_rollout_computes_the_same_trajectory(params, monkeypatch):
     """Scenario.remat (checkpoints; contraction and factor derivatives, for reverse mode)
-    changes how the rollout is differentiated, not what it computes: bit for bit. Its
-    gradients: tests/test_tuning_model.py (rev against fwd mode and differences, slow)."""
+    changes how the rollout is differentiated, not what it computes: bit for bit, at the
+    same noise block (a checkpointed rollout draws its noise in blocks of at most 100
+    periods, a plain one of 500; under the test suite's compiler settings the block alone
+    moves the last bits: tests/test_sensors.py). Its gradients: tests/test_tuning_model.py
+    (rev against fwd mode and differences, slow)."""
+    from jaxbrace import _simulate
+
+    monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", _simulate.NOISE_BLOCK_MAX_REMAT)
     scenario = BASE._replace(controller="npic", n_steps=300)
-    plain = jb.simulate_trajectory(params, scenario)
-    checkpointed = jb.simulate_trajectory(params, scenario._replace(remat=True))
+    # new functions: JAX caches traces per function, and the block is read when tracing
+    plain = jax.jit(lambda p: _simulate.simulate_trajectory.__wrapped__(p, scenario))(params)
+    checkpointed = jax.jit(lambda p: _simulate.simulate_trajectory.__wrapped__(p, scenario._replace(remat=True)))(params)
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(checkpointed)):
         np.testing.assert_array_equal(a, b)
 

@@ -160,7 +160,12 @@ def test_fe_torso_closed_loop_runs_and_measures_the_pads():
 def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
     """simulate draws the sensors' noise in blocks of periods (`_simulate.NOISE_BLOCK_MAX`, a
     speed setting): with every channel noisy and dropping out, a rollout drawn one period
-    at a time and one drawn in a single block give the same trajectory, bit for bit."""
+    at a time and one drawn in a single block give the same trajectory. To round-off: under
+    XLA's default compiler settings (the command line's) bit for bit (every results/ number
+    unchanged from blocks of 100 to 500, 2026-12-21), under the test suite's (older emitter,
+    -O0) the block may move the last bits (NPIC, 300 steps, blocks of 300 against 100: 4931
+    of its numbers, by up to 7e-10 absolute). Draws that depended on the block would move
+    the trajectory by the noise itself (2e-4 on the pose)."""
     from jaxbrace import _simulate
 
     noisy = jb.ideal_channel()._replace(noise_std=jnp.full(18, 2e-4), dropout=jnp.asarray(0.1))
@@ -175,7 +180,7 @@ def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
         trajectories.append(fresh(p, sc))
     assert np.any(np.asarray(trajectories[0].force) != 0.0)
     for a, b in zip(*(jax.tree.leaves(t) for t in trajectories)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
     # a checkpointed rollout keeps blocks of at most NOISE_BLOCK_MAX_REMAT (its gradients sum per block)
     assert _simulate._noise_block(4000, remat=True) == _simulate.NOISE_BLOCK_MAX_REMAT == 100
 
