@@ -170,7 +170,7 @@ def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
 
     noisy = jb.ideal_channel()._replace(noise_std=jnp.full(18, 2e-4), dropout=jnp.asarray(0.1))
     p = params._replace(sensors=jb.SensorParams(noisy, noisy, noisy._replace(noise_std=jnp.full(18, 0.5))))
-    sc = BASE._replace(controller="npic", n_steps=24, sensors=jb.SensorLayout(exact_state=False))
+    sc = BASE._replace(controller="pic", n_steps=24, sensors=jb.SensorLayout(exact_state=False))
     trajectories = []
     for most in (1, 24):  # 24 blocks of one period; one block of 24
         monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", most)
