@@ -58,3 +58,16 @@ def random_pose(rng, scale_mm=15.0, scale_rad=0.08):
     """(18,) admissible pose: translations of ~scale_mm, rotations of ~scale_rad per ring."""
     per_ring = np.concatenate([np.full(3, scale_mm * 1e-3), np.full(3, scale_rad)])
     return rng.uniform(-1, 1, size=18) * np.tile(per_ring, 3)
+
+
+@pytest.fixture
+def rollout_at_noise_block(monkeypatch):
+    """(params, scenario, most) -> the Trajectory of `jb.simulate_trajectory` traced anew with
+    sensor-noise blocks of at most `most` periods (`_simulate.NOISE_BLOCK_MAX`, read when
+    tracing; a new function each call, as JAX caches traces per function)."""
+    from jaxbrace import _simulate
+
+    def rollout(params, scenario, most):
+        monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", most)
+        return jax.jit(lambda p: _simulate.simulate_trajectory.__wrapped__(p, scenario))(params)
+    return rollout

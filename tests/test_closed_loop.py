@@ -114,20 +114,18 @@ def test_gradient_wrt_npic_gains_matches_central_differences(params):
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-8)
 
 
-def test_checkpointed_rollout_computes_the_same_trajectory(params, monkeypatch):
+def test_checkpointed_rollout_computes_the_same_trajectory(params, rollout_at_noise_block):
     """Scenario.remat (checkpoints; contraction and factor derivatives, for reverse mode)
     changes how the rollout is differentiated, not what it computes: bit for bit, at the
     same noise block (a checkpointed rollout draws its noise in blocks of at most 100
     periods, a plain one of 500; under the test suite's compiler settings the block alone
     moves the last bits: tests/test_sensors.py). Its gradients: tests/test_tuning_model.py
     (rev against fwd mode and differences, slow)."""
-    from jaxbrace import _simulate
+    from jaxbrace._simulate import NOISE_BLOCK_MAX_REMAT
 
-    monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", _simulate.NOISE_BLOCK_MAX_REMAT)
     scenario = BASE._replace(controller="npic", n_steps=300)
-    # new functions: JAX caches traces per function, and the block is read when tracing
-    plain = jax.jit(lambda p: _simulate.simulate_trajectory.__wrapped__(p, scenario))(params)
-    checkpointed = jax.jit(lambda p: _simulate.simulate_trajectory.__wrapped__(p, scenario._replace(remat=True)))(params)
+    plain, checkpointed = (rollout_at_noise_block(params, scenario._replace(remat=remat), NOISE_BLOCK_MAX_REMAT)
+                           for remat in (False, True))
     for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(checkpointed)):
         np.testing.assert_array_equal(a, b)
 

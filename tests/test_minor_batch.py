@@ -174,6 +174,7 @@ def test_a_sum_over_a_stack_reduces_its_operands_without_writing_the_stack():
     written = [e.outvars[0].aval.shape for e in jaxpr.eqns if e.primitive.name == "dynamic_update_slice"]
     assert (4, 3, 6, 3, 5) not in written  # the first stack, never written
     assert (4, 2, 6, 3, 5) in written  # the second: x also feeds x * y
+
     def kept(a, x, y):  # ... unless that operand is computed once (`reread`)
         r = reread(x * a[..., None])
         return jnp.sum(jnp.stack([r, r * y], axis=1), axis=0)

@@ -157,7 +157,7 @@ def test_fe_torso_closed_loop_runs_and_measures_the_pads():
     np.testing.assert_allclose(np.asarray(tr.force), -pads_x, rtol=1e-12, atol=1e-12)
 
 
-def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
+def test_the_rollout_does_not_depend_on_its_noise_block(params, rollout_at_noise_block):
     """simulate draws the sensors' noise in blocks of periods (`_simulate.NOISE_BLOCK_MAX`, a
     speed setting): with every channel noisy and dropping out, a rollout drawn one period
     at a time and one drawn in a single block give the same trajectory. To round-off: under
@@ -173,11 +173,8 @@ def test_the_rollout_does_not_depend_on_its_noise_block(params, monkeypatch):
     sc = BASE._replace(controller="pic", n_steps=24, sensors=jb.SensorLayout(exact_state=False))
     trajectories = []
     for most in (1, 24):  # 24 blocks of one period; one block of 24
-        monkeypatch.setattr(_simulate, "NOISE_BLOCK_MAX", most)
+        trajectories.append(rollout_at_noise_block(p, sc, most))
         assert _simulate._noise_block(sc.n_steps) == most
-        # a new function each time: JAX caches traces per function, and the block is read when tracing
-        fresh = jax.jit(lambda p, sc: _simulate.simulate_trajectory.__wrapped__(p, sc), static_argnames="sc")
-        trajectories.append(fresh(p, sc))
     assert np.any(np.asarray(trajectories[0].force) != 0.0)
     for a, b in zip(*(jax.tree.leaves(t) for t in trajectories)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
