@@ -3,6 +3,7 @@
 from functools import partial
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -27,6 +28,11 @@ from ._kinematics import platform_condition_numbers
 from ._types import Brace, Torso
 
 
+# jitted: evaluated eagerly, each of the Jacobian's operations would be compiled and
+# dispatched on its own (5.4 s on the first `load_config` of a process, against ~1 s).
+_home_condition_numbers = jax.jit(lambda brace: platform_condition_numbers(brace, jnp.zeros(18)))
+
+
 def load_config(path=None) -> Brace:
     """The brace model from a TOML config; `None` is the paper's brace, `configs/brace.toml`.
 
@@ -36,7 +42,7 @@ def load_config(path=None) -> Brace:
     arrays = load_brace_arrays(path)
     path = arrays.pop("path")
     brace = Brace(**{k: jnp.asarray(v, dtype=jnp.float64) for k, v in arrays.items()})
-    conds = np.asarray(platform_condition_numbers(brace, jnp.zeros(18)))
+    conds = np.asarray(_home_condition_numbers(brace))
     for k, c in enumerate(conds):
         if not c < MAX_PLATFORM_CONDITION:
             raise ConfigError(
