@@ -7,6 +7,11 @@ from jax.test_util import check_grads
 
 import jaxbrace as jb
 
+# The model functions as the tests evaluate them, jitted: eagerly, JAX compiles and
+# dispatches each of their few thousand operations on its own (seconds per test).
+mass_matrix, coriolis_forces, gravity_forces, jacobian, leg_lengths, kinetic_energy = (
+    jax.jit(f) for f in (jb.mass_matrix, jb.coriolis_forces, jb.gravity_forces, jb.jacobian,
+                         jb.leg_lengths, jb.kinetic_energy))
 
 def _state(rng):
     return jnp.asarray(random_pose(rng)), jnp.asarray(rng.normal(size=18) * 0.2)
@@ -15,7 +20,7 @@ def _state(rng):
 def test_mass_matrix_symmetric_positive_definite(brace, rng):
     for _ in range(20):
         q, _ = _state(rng)
-        m = np.asarray(jb.mass_matrix(brace, q))
+        m = np.asarray(mass_matrix(brace, q))
         np.testing.assert_allclose(m, m.T, atol=1e-15)
         eig = np.linalg.eigvalsh(m)
         assert eig.min() > 1e-3  # smallest ring inertia is 1.17e-2 kg m^2
@@ -24,11 +29,11 @@ def test_mass_matrix_symmetric_positive_definite(brace, rng):
 def test_mass_matrix_is_hessian_of_kinetic_energy(brace, rng):
     q, qd = _state(rng)
     hess = jax.jit(jax.hessian(jb.kinetic_energy, argnums=2))(brace, q, qd)
-    np.testing.assert_allclose(jb.mass_matrix(brace, q), hess, atol=1e-13)
+    np.testing.assert_allclose(mass_matrix(brace, q), hess, atol=1e-13)
 
 
 def test_mass_matrix_at_home_contains_ring_masses(brace):
-    m = np.asarray(jb.mass_matrix(brace, jnp.zeros(18)))
+    m = np.asarray(mass_matrix(brace, jnp.zeros(18)))
     for k in range(3):
         ring_mass = float(brace.ring_mass[k])
         # the ring's own mass plus a few grams of limbs
@@ -62,7 +67,7 @@ def test_coriolis_routes_agree_with_euler_lagrange(brace, rng):
     coriolis_matrix = jax.jit(jb.coriolis_matrix)
     for _ in range(3):
         q, qd = _state(rng)
-        c_fast = jb.coriolis_forces(brace, q, qd)
+        c_fast = coriolis_forces(brace, q, qd)
         c_christoffel = coriolis_matrix(brace, q, qd) @ qd
         lagrange = _euler_lagrange_bias(brace, q, qd)
         scale = np.abs(lagrange).max()
@@ -73,9 +78,9 @@ def test_coriolis_routes_agree_with_euler_lagrange(brace, rng):
 def test_gravity_is_gradient_of_potential(brace, rng):
     q, _ = _state(rng)
     np.testing.assert_allclose(
-        jb.gravity_forces(brace, q), jax.grad(jb.potential_energy, argnums=1)(brace, q), atol=1e-13
+        gravity_forces(brace, q), jax.jit(jax.grad(jb.potential_energy, argnums=1))(brace, q), atol=1e-13
     )
-    g = np.asarray(jb.gravity_forces(brace, jnp.zeros(18)))
+    g = np.asarray(gravity_forces(brace, jnp.zeros(18)))
     # Each ring carries its weight along +y (gravity along -y), plus limb shares.
     for k in range(3):
         assert g[6 * k + 1] > 9.81 * float(brace.ring_mass[k])
@@ -83,7 +88,7 @@ def test_gravity_is_gradient_of_potential(brace, rng):
 
 def test_kinetic_energy_of_pure_ring_translation(brace):
     qd = jnp.zeros(18).at[0].set(1.0)
-    t = float(jb.kinetic_energy(brace, jnp.zeros(18), qd))
+    t = float(kinetic_energy(brace, jnp.zeros(18), qd))
     # Ring B moving at 1 m/s: 1/2 m_B plus limbs of SGP 1 and 2 (a few grams) dragged along.
     assert 0.5 * float(brace.ring_mass[0]) < t < 0.5 * float(brace.ring_mass[0]) + 0.05
 
@@ -91,8 +96,8 @@ def test_kinetic_energy_of_pure_ring_translation(brace):
 def test_inverse_dynamics_inverts_forward_dynamics(brace, torso, rng):
     q, qd = _state(rng)
     tau = jnp.asarray(rng.normal(size=18) * 20)
-    qdd = jb.forward_dynamics(brace, torso, q, qd, tau)
-    np.testing.assert_allclose(jb.inverse_dynamics(brace, torso, q, qd, qdd), tau, rtol=1e-9, atol=1e-9)
+    qdd = jax.jit(jb.forward_dynamics)(brace, torso, q, qd, tau)
+    np.testing.assert_allclose(jax.jit(jb.inverse_dynamics)(brace, torso, q, qd, qdd), tau, rtol=1e-9, atol=1e-9)
 
 
 def test_check_grads_on_model_functions(brace, rng):
@@ -146,10 +151,10 @@ def test_shared_terms_equal_the_separate_functions(brace, rng):
         q, qd = _state(rng)
         qd = 10 * qd  # large velocities, so that C qd is not hidden under G
         t = terms(brace, q, qd)
-        np.testing.assert_allclose(t.mass, jb.mass_matrix(brace, q), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(t.mass, mass_matrix(brace, q), rtol=1e-13, atol=1e-15)
         np.testing.assert_allclose(t.bias - terms(brace, q, 0 * qd).bias,
-                                   jb.coriolis_forces(brace, q, qd), rtol=1e-11, atol=1e-12)
-        np.testing.assert_allclose(t.bias, jb.coriolis_forces(brace, q, qd) + jb.gravity_forces(brace, q),
+                                   coriolis_forces(brace, q, qd), rtol=1e-11, atol=1e-12)
+        np.testing.assert_allclose(t.bias, coriolis_forces(brace, q, qd) + gravity_forces(brace, q),
                                    rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(t.jacobian, jb.jacobian(brace, q), rtol=1e-13, atol=1e-15)
-        np.testing.assert_allclose(t.lengths, jb.leg_lengths(brace, q), rtol=1e-15)
+        np.testing.assert_allclose(t.jacobian, jacobian(brace, q), rtol=1e-13, atol=1e-15)
+        np.testing.assert_allclose(t.lengths, leg_lengths(brace, q), rtol=1e-15)

@@ -74,7 +74,8 @@ def test_cotangent_of_the_brace_parameters(brace, rng):
 def test_forward_mode_through_the_written_out_adjoint_raises(brace, rng):
     q, qd, _ = _case(rng, brace)
     with pytest.raises(TypeError, match="forward-mode"):
-        jax.jvp(lambda a: _written_out(brace, a, qd).mass, (q,), (jnp.ones(18),))
+        # (jitted: raised while tracing, not after evaluating the model op by op)
+        jax.jit(lambda a, t: jax.jvp(lambda x: _written_out(brace, x, qd).mass, (a,), (t,)))(q, jnp.ones(18))
 
 
 def test_unused_outputs_and_an_undifferentiated_brace(brace, rng):

@@ -20,7 +20,7 @@ def test_energy_conserved_in_free_undamped_motion(brace, torso, rng):
     state0 = jb.State(jnp.asarray(random_pose(rng, 8.0, 0.05)), jnp.asarray(rng.normal(size=18) * 0.1))
     states = jb.rollout(brace, undamped, state0, jnp.zeros((N_STEPS, 18)), DT, "rk4")
     energy = np.asarray(_energies(brace, undamped, states))
-    kinetic = np.asarray(jax.vmap(lambda s: jb.kinetic_energy(brace, s.q, s.qd))(states))
+    kinetic = np.asarray(jax.jit(jax.vmap(lambda s: jb.kinetic_energy(brace, s.q, s.qd)))(states))
     drift = np.abs(energy - energy[0]).max()
     # The motion is not trivial: kinetic energy swings by much more than the drift.
     assert kinetic.max() - kinetic.min() > 1e-2
@@ -35,7 +35,7 @@ def test_work_energy_balance_when_actuated_and_damped(brace, torso, rng):
     both carry the same O(dt^4) error and the balance can be checked tightly.
     """
     state0 = jb.State(jnp.asarray(random_pose(rng, 5.0, 0.03)), jnp.zeros(18))
-    hold = jb.inverse_dynamics(brace, torso, jnp.zeros(18), jnp.zeros(18), jnp.zeros(18))
+    hold = jax.jit(jb.inverse_dynamics)(brace, torso, jnp.zeros(18), jnp.zeros(18), jnp.zeros(18))
     t = np.arange(N_STEPS) * DT
     taus = jnp.asarray(hold + 5.0 * np.sin(2 * np.pi * 1.5 * t)[:, None] * rng.normal(size=18))
 

@@ -6,6 +6,7 @@ torso's rotational stiffness); the tests check both facts, and that with a stiff
 rotational torso the same forces bring the brace to the pose from home.
 """
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -21,6 +22,7 @@ def _target():
     return jnp.asarray(q)
 
 
+@jax.jit  # (eagerly, JAX dispatches each of the model's operations on its own)
 def _hold(brace, torso, q):
     return jb.inverse_dynamics(brace, torso, q, jnp.zeros(18), jnp.zeros(18))
 
@@ -28,12 +30,12 @@ def _hold(brace, torso, q):
 def test_hold_forces_balance_gravity_and_torso(brace, torso):
     q = _target()
     tau = _hold(brace, torso, q)
-    wrench = jb.jacobian(brace, q).T @ tau
-    expected = jb.gravity_forces(brace, q) + torso.stiffness.reshape(-1) * q
+    wrench = jax.jit(jb.jacobian)(brace, q).T @ tau
+    expected = jax.jit(jb.gravity_forces)(brace, q) + torso.stiffness.reshape(-1) * q
     np.testing.assert_allclose(wrench, expected, atol=1e-10)
     # pushing each ring 12 mm against 2758 N/m takes 33.1 N in x
     np.testing.assert_allclose(np.asarray(wrench)[[0, 6, 12]], -33.1, atol=0.05)
-    qdd = jb.forward_dynamics(brace, torso, q, jnp.zeros(18), tau)
+    qdd = jax.jit(jb.forward_dynamics)(brace, torso, q, jnp.zeros(18), tau)
     assert np.abs(np.asarray(qdd)).max() < 1e-10
 
 

@@ -6,6 +6,9 @@ from conftest import random_pose
 
 import jaxbrace as jb
 
+# jitted as the tests evaluate them (eagerly, JAX dispatches each operation on its own)
+leg_lengths, jacobian = jax.jit(jb.leg_lengths), jax.jit(jb.jacobian)
+
 # Leg lengths at the home pose from the repaired Table 2 (mm), also in results/home_pose.md.
 HOME_LENGTHS_MM = [
     274.3, 193.7, 337.9, 338.4, 194.7, 282.8,
@@ -15,7 +18,7 @@ HOME_LENGTHS_MM = [
 
 
 def test_home_leg_lengths(brace):
-    lengths = np.asarray(jb.leg_lengths(brace, jnp.zeros(18))) * 1e3
+    lengths = np.asarray(leg_lengths(brace, jnp.zeros(18))) * 1e3
     np.testing.assert_allclose(lengths, HOME_LENGTHS_MM, atol=0.06)
     np.testing.assert_allclose(brace.home_lengths, lengths * 1e-3, atol=1e-12)
 
@@ -24,35 +27,36 @@ def test_pure_translation_moves_legs_as_expected(brace):
     # Moving ring D alone changes only SGP 3 legs; moving ring B changes SGP 1 and 2.
     dq = np.zeros(18)
     dq[12] = 0.01
-    dl = np.asarray(jb.leg_lengths(brace, jnp.asarray(dq)) - brace.home_lengths)
+    dl = np.asarray(leg_lengths(brace, jnp.asarray(dq)) - brace.home_lengths)
     assert np.abs(dl[:12]).max() < 1e-12 and np.linalg.norm(dl[12:]) > 1e-3
     dq = np.zeros(18)
     dq[0] = 0.01
-    dl = np.asarray(jb.leg_lengths(brace, jnp.asarray(dq)) - brace.home_lengths)
+    dl = np.asarray(leg_lengths(brace, jnp.asarray(dq)) - brace.home_lengths)
     assert np.linalg.norm(dl[:6]) > 1e-3 and np.linalg.norm(dl[6:12]) > 1e-3
     assert np.abs(dl[12:]).max() < 1e-12
 
 
 def test_jacobian_matches_central_differences(brace, rng):
+    autodiff = jax.jit(jax.jacfwd(jb.leg_lengths, argnums=1))
     for _ in range(5):
         q = random_pose(rng)
-        jac = np.asarray(jb.jacobian(brace, jnp.asarray(q)))
+        jac = np.asarray(jacobian(brace, jnp.asarray(q)))
         h = 1e-6
         fd = np.stack(
             [
-                (np.asarray(jb.leg_lengths(brace, jnp.asarray(q + h * e)))
-                 - np.asarray(jb.leg_lengths(brace, jnp.asarray(q - h * e)))) / (2 * h)
+                (np.asarray(leg_lengths(brace, jnp.asarray(q + h * e)))
+                 - np.asarray(leg_lengths(brace, jnp.asarray(q - h * e)))) / (2 * h)
                 for e in np.eye(18)
             ],
             axis=1,
         )
         np.testing.assert_allclose(jac, fd, atol=1e-8)
         # and against autodiff of the leg lengths
-        np.testing.assert_allclose(jac, jax.jacfwd(jb.leg_lengths, argnums=1)(brace, q), atol=1e-13)
+        np.testing.assert_allclose(jac, autodiff(brace, q), atol=1e-13)
 
 
 def test_jacobian_is_block_lower_bidiagonal(brace, rng):
-    jac = np.asarray(jb.jacobian(brace, jnp.asarray(random_pose(rng))))
+    jac = np.asarray(jacobian(brace, jnp.asarray(random_pose(rng))))
     assert np.all(jac[:6, 6:] == 0) and np.all(jac[6:12, 12:] == 0) and np.all(jac[12:, :6] == 0)
 
 
@@ -60,7 +64,7 @@ def test_forward_kinematics_round_trip(brace, rng):
     fk = jax.jit(jb.forward_kinematics)
     for _ in range(10):
         q = random_pose(rng)
-        result = fk(brace, jb.leg_lengths(brace, jnp.asarray(q)))
+        result = fk(brace, leg_lengths(brace, jnp.asarray(q)))
         assert int(result.status) == jb.FK_CONVERGED
         assert result.iterations < 10
         np.testing.assert_allclose(result.q, q, atol=1e-10)
@@ -68,7 +72,7 @@ def test_forward_kinematics_round_trip(brace, rng):
 
 def test_forward_kinematics_reports_iteration_cap(brace, rng):
     q = random_pose(rng)
-    result = jb.forward_kinematics(brace, jb.leg_lengths(brace, jnp.asarray(q)), max_iter=1)
+    result = jb.forward_kinematics(brace, leg_lengths(brace, jnp.asarray(q)), max_iter=1)
     assert int(result.status) == jb.FK_NOT_CONVERGED
     assert result.residual > 1e-12
 
@@ -86,8 +90,8 @@ def test_forward_kinematics_reports_singular_jacobian(brace):
 
 def test_forward_kinematics_vmaps(brace, rng):
     qs = np.stack([random_pose(rng) for _ in range(4)])
-    lengths = jax.vmap(jb.leg_lengths, in_axes=(None, 0))(brace, jnp.asarray(qs))
-    result = jax.vmap(jb.forward_kinematics, in_axes=(None, 0))(brace, lengths)
+    lengths = jax.jit(jax.vmap(jb.leg_lengths, in_axes=(None, 0)))(brace, jnp.asarray(qs))
+    result = jax.jit(jax.vmap(jb.forward_kinematics, in_axes=(None, 0)))(brace, lengths)
     assert result.q.shape == (4, 18) and result.status.shape == (4,)
     np.testing.assert_allclose(result.q, qs, atol=1e-10)
 

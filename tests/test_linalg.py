@@ -124,19 +124,20 @@ def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):
         def loss(a_, b_):
             return jnp.sum(jnp.sin(product(a_, b_)) * jnp.cos(a_).sum())
 
-        plain_value = product(a, b)
-        plain_grad = jax.grad(loss, argnums=(0, 1))(a, b)
-        plain_fwd = jax.jacfwd(loss)(a, b)
-        with contraction_tangents():
-            value = product(a, b)
-            grads = jax.grad(loss, argnums=(0, 1))(a, b)
-            grad_b_only = jax.grad(lambda b_: loss(a, b_))(b)  # a is a constant: a symbolic zero
+        # (each derivative jitted: one program each, not one per operation)
+        plain_value = jax.jit(product)(a, b)
+        plain_grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(a, b)
+        plain_fwd = jax.jit(jax.jacfwd(loss))(a, b)
+        with contraction_tangents():  # (read when tracing: each jit below is a new function)
+            value = jax.jit(lambda x, y: product(x, y))(a, b)
+            grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(a, b)
+            grad_b_only = jax.jit(jax.grad(lambda b_: loss(a, b_)))(b)  # a is a constant: a symbolic zero
             if product is _cross:
                 with pytest.raises(TypeError, match="forward-mode"):
-                    jax.jacfwd(loss)(a, b)
+                    jax.jit(jax.jacfwd(loss))(a, b)
                 fwd = plain_fwd
             else:
-                fwd = jax.jacfwd(loss)(a, b)
+                fwd = jax.jit(jax.jacfwd(loss))(a, b)
         assert np.array_equal(value, plain_value), product
         for g, h in [(grads[0], plain_grad[0]), (grads[1], plain_grad[1]), (fwd, plain_fwd),
                      (grad_b_only, plain_grad[1])]:

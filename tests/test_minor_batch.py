@@ -32,7 +32,7 @@ def test_brace_terms_agree_with_vmap(params):
     def terms(q, qd):
         return brace_terms(params.brace, q, qd)
 
-    _close(jax.jit(jb.vmap_minor(terms))(q, qd), jax.vmap(terms)(q, qd))
+    _close(jax.jit(jb.vmap_minor(terms))(q, qd), jax.jit(jax.vmap(terms))(q, qd))
 
 
 def test_the_closed_loop_rollout_agrees_with_vmap(params):

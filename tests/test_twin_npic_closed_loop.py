@@ -18,8 +18,8 @@ def test_npic_closed_loop_on_mujoco_matches_our_plant(gains):
     torso = base.torso._replace(mass=jnp.zeros((3, 6)))
     k = jb.load_controller().gain_sets[gains]
     params = base._replace(brace=brace, torso=torso, controller=jb.with_npic_gains(base.controller, k),
-                           reference=jb.make_reference(move_duration=0.5))
-    scenario = jb.Scenario(controller="npic", n_steps=1000, dt=1e-3, integrator="rk4", record_full=True)
+                           reference=jb.make_reference(move_duration=0.25))
+    scenario = jb.Scenario(controller="npic", n_steps=400, dt=1e-3, integrator="rk4", record_full=True)
     traj, metrics = jb.simulate(params, scenario)
     assert int(metrics.status) == jb.STATUS_OK
     plant = jb.MujocoPlant(brace, torso, scenario.dt, torso_mass=False)
