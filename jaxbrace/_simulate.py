@@ -378,11 +378,17 @@ def _noise_block(n_steps: int, remat: bool = False) -> int:
 # (a gradient, a batch, the user's own jit) the plain `simulate_trajectory` is traced instead.
 _simulate_trajectory_alone = jax.jit(simulate_trajectory.__wrapped__, static_argnames=("scenario",),
                                      compiler_options=rollout_compiler_options())
+
+
+def _rollout_metrics(traj: Trajectory, params: SimParams):
+    return compute_metrics(traj, params.controller, x_of(params.reference.displacement))
+
+
 # The metrics of a rollout called on arrays, as one program: evaluated eagerly, JAX would
 # compile and dispatch each of their ~60 operations on its own (~3 s on a process's first
 # rollout of each length). Its values are those that the metrics take inside a batch or a
 # gradient, where they are traced into the caller's program.
-_compute_metrics_alone = jax.jit(compute_metrics)
+_rollout_metrics_alone = jax.jit(_rollout_metrics)
 
 
 def simulate(params: SimParams, scenario: Scenario):
@@ -394,8 +400,7 @@ def simulate(params: SimParams, scenario: Scenario):
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     traj = (simulate_trajectory if traced else _simulate_trajectory_alone)(params, scenario)
-    disp_x = x_of(params.reference.displacement)
-    return traj, (compute_metrics if traced else _compute_metrics_alone)(traj, params.controller, disp_x)
+    return traj, (_rollout_metrics if traced else _rollout_metrics_alone)(traj, params)
 
 
 _control_period_jit = jax.jit(control_period, static_argnums=(2,))

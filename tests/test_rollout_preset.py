@@ -52,3 +52,24 @@ def test_the_preset_is_chosen_by_the_environment(monkeypatch):
     monkeypatch.delenv(ROLLOUT_PRESET_ENV)
     options = jb.rollout_compiler_options()
     assert options in ({}, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"})
+
+
+def test_simulate_on_arrays_is_two_programs():
+    """On arrays, the rollout and its metrics are one compiled program each, not the
+    metrics' operations compiled and dispatched one by one; the metrics are those of the
+    same call inside a jit (where they are traced into the caller's program)."""
+    _, params, scenario = benchmark_case()
+    scenario = scenario._replace(controller="pic", n_steps=37)  # a length no other test compiles
+    compiled = []
+    counting = [True]
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, _, **kw: compiled.append(kw.get("fun_name")) if (
+            counting[0] and event == "/jax/core/compile/backend_compile_duration") else None)
+    _, metrics = jb.simulate(params, scenario)
+    counting[0] = False
+    assert sorted(compiled) == ["jit(_rollout_metrics)", "jit(simulate_trajectory)"], compiled
+    # (inside a jit the rollout compiles without the preset: the suite's emitter rounds the
+    # two programs differently in the last bits, which the small position errors magnify)
+    inside = jax.jit(lambda p: jb.simulate(p, scenario)[1])(params)
+    for name, a, b in zip(metrics._fields, metrics, inside):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=0, err_msg=name)
