@@ -380,8 +380,9 @@ _simulate_trajectory_alone = jax.jit(simulate_trajectory.__wrapped__, static_arg
                                      compiler_options=rollout_compiler_options())
 
 
-def _rollout_metrics(traj: Trajectory, params: SimParams):
-    return compute_metrics(traj, params.controller, x_of(params.reference.displacement))
+def _rollout_metrics(traj: Trajectory, ctrl: ControllerParams, displacement):
+    """`compute_metrics` of a rollout; displacement (18,) the reference's move."""
+    return compute_metrics(traj, ctrl, x_of(displacement))
 
 
 # The metrics of a rollout called on arrays, as one program: evaluated eagerly, JAX would
@@ -400,7 +401,8 @@ def simulate(params: SimParams, scenario: Scenario):
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     traj = (simulate_trajectory if traced else _simulate_trajectory_alone)(params, scenario)
-    return traj, (_rollout_metrics if traced else _rollout_metrics_alone)(traj, params)
+    metrics = _rollout_metrics if traced else _rollout_metrics_alone
+    return traj, metrics(traj, params.controller, params.reference.displacement)
 
 
 _control_period_jit = jax.jit(control_period, static_argnums=(2,))

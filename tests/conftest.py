@@ -34,6 +34,10 @@ def pytest_configure(config):
     jb.use_cpu_devices(2)
 
 
+# Tests jit what they evaluate more than trivially: called outside a jit, a JAX function runs
+# operation by operation, each operation compiled on first use (~35 ms) and dispatched on its
+# own, seconds per model function (2,779 such compiles in the default suite before 2026-12-21).
+
 # Tests compile afresh and write nothing under ~/.cache (subprocesses inherit this);
 # tests/test_compile_cache.py turns the cache on for its own runs.
 os.environ.setdefault(jb._devices.COMPILE_CACHE_ENV, "off")

@@ -7,11 +7,11 @@ from jax.test_util import check_grads
 
 import jaxbrace as jb
 
-# The model functions as the tests evaluate them, jitted: eagerly, JAX compiles and
-# dispatches each of their few thousand operations on its own (seconds per test).
+# the model functions as the tests evaluate them, jitted (tests/conftest.py)
 mass_matrix, coriolis_forces, gravity_forces, jacobian, leg_lengths, kinetic_energy = (
     jax.jit(f) for f in (jb.mass_matrix, jb.coriolis_forces, jb.gravity_forces, jb.jacobian,
                          jb.leg_lengths, jb.kinetic_energy))
+
 
 def _state(rng):
     return jnp.asarray(random_pose(rng)), jnp.asarray(rng.normal(size=18) * 0.2)

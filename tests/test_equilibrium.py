@@ -22,7 +22,7 @@ def _target():
     return jnp.asarray(q)
 
 
-@jax.jit  # (eagerly, JAX dispatches each of the model's operations on its own)
+@jax.jit  # (tests/conftest.py: jit what a test evaluates)
 def _hold(brace, torso, q):
     return jb.inverse_dynamics(brace, torso, q, jnp.zeros(18), jnp.zeros(18))
 

@@ -6,7 +6,7 @@ from conftest import random_pose
 
 import jaxbrace as jb
 
-# jitted as the tests evaluate them (eagerly, JAX dispatches each operation on its own)
+# jitted as the tests evaluate them (tests/conftest.py)
 leg_lengths, jacobian = jax.jit(jb.leg_lengths), jax.jit(jb.jacobian)
 
 # Leg lengths at the home pose from the repaired Table 2 (mm), also in results/home_pose.md.

@@ -124,7 +124,7 @@ def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):
         def loss(a_, b_):
             return jnp.sum(jnp.sin(product(a_, b_)) * jnp.cos(a_).sum())
 
-        # (each derivative jitted: one program each, not one per operation)
+        # (each derivative jitted, tests/conftest.py)
         plain_value = jax.jit(product)(a, b)
         plain_grad = jax.jit(jax.grad(loss, argnums=(0, 1)))(a, b)
         plain_fwd = jax.jit(jax.jacfwd(loss))(a, b)

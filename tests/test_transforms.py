@@ -38,8 +38,7 @@ def test_jit_vmap_grad_and_no_retrace(name, brace, torso, rng):
     assert np.all(np.isfinite(out))
     batched(qs + 1e-4, qds)  # new values, same shapes: no new trace
     assert len(traces) == 1
-    # the vmapped result equals the per-sample one (jitted: eagerly, JAX would compile and
-    # dispatch each of the model's operations on its own, seconds per function)
+    # the vmapped result equals the per-sample one (jitted, tests/conftest.py)
     single = jax.jit(lambda q, qd: fn(brace, torso, q, qd))
     np.testing.assert_allclose(out[1], single(qs[1], qds[1]), rtol=1e-12, atol=1e-12)
 
