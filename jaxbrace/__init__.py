@@ -117,12 +117,12 @@ from ._control import ControllerModel as ControllerModel
 from ._control import ControllerState as ControllerState
 from ._control import controller_init as controller_init
 from ._control import controller_step as controller_step
-from ._simulate import ClosedLoopRun as ClosedLoopRun
+from ._closed_loop import ClosedLoopRun as ClosedLoopRun
 from ._simulate import control_init as control_init
 from ._simulate import control_period as control_period
 from ._simulate import make_controller as make_controller
 from ._simulate import perfect_model as perfect_model
-from ._simulate import run_closed_loop as run_closed_loop
+from ._closed_loop import run_closed_loop as run_closed_loop
 from ._simulate import loop_init as loop_init
 from ._simulate import loop_step as loop_step
 

@@ -22,6 +22,7 @@ mean acceleration of the previous period, (qd - qd_prev) / dt: what a sampled fo
 sensor between brace and torso reads without an algebraic loop through the torso mass.
 """
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -106,15 +107,12 @@ class MujocoPlant:
         self.torso = torso if torso_mass else torso._replace(mass=jnp.zeros_like(torso.mass))
         self.model = build_model(brace, torso if torso_mass else None, timestep=dt, integrator="RK4")
         self.q0 = np.zeros(18) if q0 is None else np.asarray(q0, float)
-        self._wrench = jax.jit(torso_wrench)
 
     def _truth(self, state, qd_prev):
-        from .twin.simulate import get_state
-
-        q, qd = get_state(self.brace, state.data)
-        wrench = self._wrench(self.torso, q, qd, (qd - qd_prev) / self.dt)
-        state.qd = qd
-        return Signals(jnp.asarray(q), jnp.asarray(qd), wrench)
+        truth = _mujoco_signals(self.brace, self.torso, state.data.qpos[:21], state.data.qvel[:18], qd_prev,
+                                self.dt)
+        state.qd = truth.qd
+        return truth
 
     def init(self):
         import mujoco
@@ -140,6 +138,31 @@ class MujocoPlant:
 
 
 @jax.jit
+def _mujoco_signals(brace: Brace, torso: Torso, qpos, qvel, qd_prev, dt) -> Signals:
+    """The analytic torso plant's truth at a MuJoCo state (qpos (21,), qvel (18,)): our q, qd
+    and the torso wrench with the mean acceleration since qd_prev (18,) over dt (s)."""
+    from .twin.convert import qpos_to_q, qvel_to_qd
+
+    q = qpos_to_q(brace, qpos)
+    qd = qvel_to_qd(q, qvel)
+    return Signals(q, qd, torso_wrench(torso, q, qd, (qd - qd_prev) / dt))
+
+
+@partial(jax.jit, static_argnames=("moments",))
+def _fe_signals(brace: Brace, qpos, qvel, pad_pos, ring_pos, pad_force, moments: bool) -> Signals:
+    """The FE plant's truth at a MuJoCo state: our q, qd and the wrench of the pads' forces
+    (`_pads_to_wrench`; moments=False: the moment channels read 0). pad_pos (18, 3), ring_pos
+    (3, 3) and pad_force (18, 3) as in `_pads_to_wrench`."""
+    from .twin.convert import qpos_to_q, qvel_to_qd
+
+    q = qpos_to_q(brace, qpos)
+    wrench = _pads_to_wrench(q.reshape(3, 6)[:, 3:], pad_pos.reshape(3, 6, 3), ring_pos,
+                             pad_force.reshape(3, 6, 3))
+    if not moments:  # a force sensor per ring: the moment channels read 0
+        wrench = wrench.reshape(3, 6).at[:, 3:].set(0.0).reshape(18)
+    return Signals(q, qvel_to_qd(q, qvel), wrench)
+
+
 def _pads_to_wrench(theta, pad_pos, ring_pos, pad_force):
     """(18,) generalised wrench on the torso from the torso's force on each pad.
 
@@ -186,20 +209,13 @@ class FEPlant:
 
     def _truth(self, state):
         from .twin.fe_torso import pad_contact_forces
-        from .twin.simulate import get_state
 
         data = state.data
-        q, qd = get_state(self.brace, data)
-        pad_force = pad_contact_forces(self.model, data, self.info["pad_geoms"])  # torso on pad
-        state.pad_force = pad_force
-        pad_pos = data.geom_xpos[self.info["pad_geoms"]].reshape(3, 6, 3)
-        ring_pos = data.xpos[1:4]
-        wrench = _pads_to_wrench(jnp.asarray(q).reshape(3, 6)[:, 3:], pad_pos, ring_pos,
-                                 pad_force.reshape(3, 6, 3))
-        if not self.moments:  # a force sensor per ring: the moment channels read 0
-            wrench = wrench.reshape(3, 6).at[:, 3:].set(0.0).reshape(18)
-        state.qd = qd
-        return Signals(jnp.asarray(q), jnp.asarray(qd), wrench)
+        state.pad_force = pad_contact_forces(self.model, data, self.info["pad_geoms"])  # torso on pad
+        truth = _fe_signals(self.brace, data.qpos[:21], data.qvel[:18], data.geom_xpos[self.info["pad_geoms"]],
+                            data.xpos[1:4], state.pad_force, self.moments)
+        state.qd = truth.qd
+        return truth
 
     def init(self):
         from .twin.simulate import set_state

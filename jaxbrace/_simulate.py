@@ -2,7 +2,7 @@
 
 `simulate(params, scenario)` runs the JAX plant (brace + analytic torso, `_plants`), the
 sensor models (`_sensors`) and the controller (`_control.controller_step`, the same step
-that drives the MuJoCo plants in `_plants.run_closed_loop`). Every gain, impedance, torso,
+that drives the plants outside JAX in `_closed_loop.run_closed_loop`). Every gain, impedance, torso,
 brace and sensor parameter, the move (`params.reference`) and the noise seed live in
 `params` as array leaves, so the same compiled function serves any of them and can be
 `jax.grad`-ed and `jax.vmap`-ed; `scenario` holds only the structure (controller kind,
@@ -37,7 +37,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ._control import (
     ACCELERATION_SOURCES,
@@ -55,6 +54,7 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
+from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
                        sensor_noise)
@@ -306,12 +306,13 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     # one select for the freeze after a divergence (`loop_step`) instead of one of each per
     # leaf; the slices that unpack it fuse into their users.
     carry0 = loop_init(params, scenario)
-    rest0, unravel = _ravel(carry0._replace(status=None))
+    packing = packing_of(carry0._replace(status=None))
+    rest0 = packing.pack(carry0._replace(status=None))
 
     def step(carry, k_noise):
         rest, status = carry
-        new, diverged, record = _period(params, scenario, unravel(rest)._replace(status=status), *k_noise)
-        new_rest = jnp.where(diverged, rest, _flat(new._replace(status=None)))
+        new, diverged, record = _period(params, scenario, packing.unpack(rest)._replace(status=status), *k_noise)
+        new_rest = jnp.where(diverged, rest, packing.pack(new._replace(status=None)))
         return (new_rest, new.status), record
 
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
@@ -330,25 +331,6 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     # shape into a reduction over the steps and sum in an order that depends on the device
     # layout (rows must be bit-identical on 1 or many devices)
     return jax.lax.optimization_barrier(traj)
-
-
-def _flat(tree):
-    """Every leaf of a pytree, in order, as one float64 vector."""
-    return jnp.concatenate([jnp.ravel(x).astype(jnp.float64) for x in jax.tree.leaves(tree)])
-
-
-def _ravel(tree):
-    """(`_flat(tree)`, function flat -> tree): the leaves' values survive the round trip
-    exactly (bool, integers below 2^53 and float64 leaves)."""
-    leaves, treedef = jax.tree.flatten(tree)
-    shapes = [(jnp.shape(x), jnp.result_type(x)) for x in leaves]
-    flat = _flat(tree)
-    bounds = np.cumsum([0] + [int(np.prod(s)) for s, _ in shapes])
-
-    def unravel(v):
-        return jax.tree.unflatten(treedef, [v[i:j].reshape(s).astype(d)
-                                            for (s, d), i, j in zip(shapes, bounds[:-1], bounds[1:])])
-    return flat, unravel
 
 
 # Periods whose sensor draws are made in one call (memory: 0.43 kB each, per patient). The
@@ -403,68 +385,3 @@ def simulate(params: SimParams, scenario: Scenario):
     traj = (simulate_trajectory if traced else _simulate_trajectory_alone)(params, scenario)
     metrics = _rollout_metrics if traced else _rollout_metrics_alone
     return traj, metrics(traj, params.controller, params.reference.displacement)
-
-
-_control_period_jit = jax.jit(control_period, static_argnums=(2,))
-_control_init_jit = jax.jit(control_init, static_argnums=(1,))
-_status_jit = jax.jit(_status)
-
-
-class ClosedLoopRun(NamedTuple):
-    """`run_closed_loop`'s result: the records of `simulate` and the plant's own."""
-
-    trajectory: Trajectory  # full = (q, qd, measured wrench, tau), each (n, 18)
-    extras: dict  # name -> (n, ...) arrays from plant.extras (e.g. the FE pads), else {}
-
-
-def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: SensorParams,
-                    layout: SensorLayout = SensorLayout(), seed=0, safety: SafetyParams | None = None,
-                    faults: Faults | None = None) -> ClosedLoopRun:
-    """The closed loop around any plant (`jaxbrace._plants`), one period after another.
-
-    Runs the very `control_period` (sensors, then `controller_step`) that the scan of
-    `simulate` runs; only the plant differs. The plant's dt must equal controller.dt.
-    A plant that raises FloatingPointError, or a non-finite or absurd state, ends the run
-    with STATUS_DIVERGED (the remaining records repeat the last state). safety, faults: the
-    safety monitor and injected faults of `simulate` (`SimParams.safety`, `.faults`).
-    """
-    if abs(plant.dt - controller.dt) > 1e-15:
-        raise ValueError(f"plant dt {plant.dt} differs from the controller's dt {controller.dt}")
-    seed = jnp.asarray(seed, dtype=jnp.uint32)
-    state, truth = plant.init()
-    sstate, cstate = _control_init_jit(controller, layout, truth)
-    guard = guard_init(safety, faults, sstate.filtered)
-    p_max = DEFAULT_MAX_PRESSURE_KPA if safety is None else safety.max_pressure_kpa
-    status = jnp.asarray(STATUS_OK)
-    rows, extras = [], []
-    for k in range(n_steps):
-        out = _control_period_jit(controller, sensors, layout, seed, sstate, cstate, truth, k,
-                                  safety, faults, guard)
-        command, _, sstate, cstate = out[:4]
-        guard = out[4] if guard is not None else None
-        tau = np.asarray(command.tau)
-        q = truth.q
-        extras.append(plant.extras(state) if hasattr(plant, "extras") else {})
-        try:
-            new_state, new_truth = plant.step(state, tau)
-            mech_new = State(new_truth.q, new_truth.qd)
-        except FloatingPointError:
-            new_state, new_truth, mech_new = state, truth, State(jnp.full(18, jnp.nan), truth.qd)
-        _, status, stroke, tau_abs, flags, pressure = _status_jit(plant.brace, q, tau, mech_new, status,
-                                                                  truth.wrench, p_max)
-        flags = flags | _pinned_flag(controller.params, cstate)
-        if guard is not None:
-            flags = flags | guard.flags
-        rows.append(Trajectory(
-            t=k * controller.dt, x=x_of(np.asarray(q)), x_desired=command.x_desired,
-            x_virtual=command.x_virtual, force=command.force, theta_hat=command.theta_hat,
-            tau_abs_max=tau_abs, stroke_abs_max=stroke, status=status, flags=flags, pressure_kpa=pressure,
-            full=(np.asarray(q), np.asarray(truth.qd), np.asarray(truth.wrench), tau)))
-        if int(status) == STATUS_DIVERGED:
-            rows += [rows[-1]._replace(t=j * controller.dt) for j in range(k + 1, n_steps)]
-            extras += [extras[-1]] * (n_steps - k - 1)
-            break
-        state, truth = new_state, new_truth
-    traj = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *rows)
-    ex = {name: np.stack([e[name] for e in extras]) for name in (extras[0] if extras else {})}
-    return ClosedLoopRun(traj, ex)
