@@ -63,4 +63,22 @@ def test_pads_touch_without_preload_at_home():
         dist = fe.pad_contact_distances(model, data, info["pad_geoms"])
         assert len(dist) > 0 and lo <= dist.min() and dist.max() <= hi, (clearance, dist.min(), dist.max())
         if clearance == 0.0:
-            assert np.abs(fe.pad_contact_forces(model, data, info["pad_geoms"])).sum() > 1e-2
+            forces = fe.pad_contact_forces(model, data, info["pad_geoms"])
+            assert np.abs(forces).sum() > 1e-2
+            np.testing.assert_array_equal(forces, _pad_forces_contact_by_contact(model, data, info["pad_geoms"]))
+
+
+def _pad_forces_contact_by_contact(model, data, pad_geoms):
+    """The pads' forces summed one MuJoCo contact after another (what pad_contact_forces batches)."""
+    import mujoco
+
+    out, f6 = np.zeros((len(pad_geoms), 3)), np.zeros(6)
+    pads = [int(g) for g in pad_geoms]
+    for i in range(data.ncon):
+        con = data.contact[i]
+        g1, g2 = int(con.geom[0]), int(con.geom[1])
+        if g1 in pads or g2 in pads:  # the force acts on geom2, its opposite on geom1
+            mujoco.mj_contactForce(model, data, i, f6)
+            pad, sign = (pads.index(g1), -1.0) if g1 in pads else (pads.index(g2), 1.0)
+            out[pad] += sign * (con.frame.reshape(3, 3).T @ f6[:3])
+    return out

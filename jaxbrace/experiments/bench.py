@@ -588,8 +588,9 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     closed_loop(nc)
     peers["mujoco C closed loop, JAX controller"] = dict(
         n_steps=nc, us_per_step=1e6 * (time.perf_counter() - t) / nc,
-        note="MuJoCo C RK4 plant (jb.MujocoPlant) and the JAX sensors + controller period "
-             "(jb.run_closed_loop), one jitted call per step")
+        note="MuJoCo C RK4 plant (jb.MujocoPlant, the torso wrench a JAX call at each of its 4 "
+             "stages) and the JAX sensors + controller period (jb.run_closed_loop), one compiled "
+             "program per period")
 
     from mujoco import mjx
 

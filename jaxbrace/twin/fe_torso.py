@@ -252,21 +252,24 @@ def pad_contact_distances(model, data, pad_geoms):
 
 
 def pad_contact_forces(model, data, pad_geoms):
-    """(n_pads, 3) world force that the torso exerts on each pad (sum over its contacts)."""
-    index = {int(g): p for p, g in enumerate(pad_geoms)}
+    """(n_pads, 3) world force that the torso exerts on each pad (sum over its contacts, in
+    the order MuJoCo lists them)."""
+    pad_of = np.full(model.ngeom, -1)
+    pad_of[np.asarray(pad_geoms, dtype=int)] = np.arange(len(pad_geoms))
+    geoms = np.asarray(data.contact.geom).reshape(-1, 2)
+    on_first = pad_of[geoms[:, 0]] >= 0
+    # MuJoCo's force acts on geom2 (the frame's normal points from geom1 to geom2): on a pad
+    # that is geom1 it is the opposite.
+    pad = np.where(on_first, pad_of[geoms[:, 0]], pad_of[geoms[:, 1]])
+    sign = np.where(on_first, -1.0, 1.0)
     out = np.zeros((len(pad_geoms), 3))
-    f6 = np.zeros(6)
-    for i in range(data.ncon):
-        con = data.contact[i]
-        g1, g2 = int(con.geom[0]), int(con.geom[1])
-        if g1 in index:
-            pad, sign = index[g1], -1.0  # MuJoCo's force acts on geom2 (the frame's normal
-        elif g2 in index:  # points from geom1 to geom2): on geom1 it is the opposite.
-            pad, sign = index[g2], 1.0
-        else:
-            continue
-        mujoco.mj_contactForce(model, data, i, f6)
-        out[pad] += sign * (con.frame.reshape(3, 3).T @ f6[:3])
+    touching = np.nonzero(pad >= 0)[0]
+    local = np.zeros((len(touching), 6))  # [normal, two tangential, three torsional] per contact
+    for row, i in enumerate(touching):  # one call per pad contact (a few dozen)
+        mujoco.mj_contactForce(model, data, int(i), local[row])
+    frames = np.asarray(data.contact.frame).reshape(-1, 3, 3)[touching]  # rows: the frame's axes
+    world = np.matmul(np.swapaxes(frames, 1, 2), local[:, :3, None])[..., 0]
+    np.add.at(out, pad[touching], sign[touching, None] * world)  # in contact order
     return out
 
 
