@@ -111,3 +111,31 @@ def test_scan_body_op_count_counts_tuple_shaped_ops_and_a_conditional_s_largest_
     counts = scan_body_op_count(_TOY_HLO)
     assert counts["fusion"] == 2 and counts["conditional"] == 1
     assert counts["total"] == 2 + 1 + 3  # the two fusions, the conditional, sine-cosine-exp
+
+
+def test_a_ratio_target_met_only_in_its_median_says_so():
+    """The bench's verdicts: a median of per-pair ratios under its limit is met, and the
+    target records whether every pair was (load can move single pairs across the limit)."""
+    from jaxbrace.experiments.bench import _targets
+
+    def pairs(lo, median, hi):
+        return {"median": median, "min": lo, "max": hi, "pairs": 5}
+
+    res = {
+        "single": {"us_per_step": 30.0, "compile_s": 2.0,
+                   "paired_with_mujoco_euler": {"ratio": pairs(2.4, 2.7, 4.4)}},
+        "peers": {"numpy loop": {"us_per_step": 3000.0}, "numba": {"us_per_step": 100.0}},
+        "batched": [{"patients": 1000, "n_steps": 4000, "wall_s": 10.0, "batching": "vmap_minor",
+                     "ratio_to_adjacent_mujoco_euler": pairs(0.3, 0.35, 0.4)}],
+        "gradients": {"modes": {"reverse, checkpointed": {"multiple_of_forward": 3.1, "compile_s": 9.0,
+                                                          "paired_with_forward": pairs(2.9, 3.1, 3.3)}}},
+    }
+    t = {x["target"].split(" (")[0].split(" wall")[0]: x for x in _targets(res)}
+    single = t["single step / MuJoCo C open-loop Euler step"]
+    assert single["met"] and not single["every_pair"] and single["pairs_range"] == [2.4, 4.4]
+    batch = t["batched"]
+    assert batch["met"] and batch["every_pair"]
+    grad = t["reverse-mode gradient"]
+    assert not grad["met"] and not grad["every_pair"]
+    assert t["Monte Carlo 1000 x 4000"]["met"] and t["compile, rollout"]["met"]
+    assert not t["compile, reverse-mode gradient"]["met"] and "every_pair" not in t["compile, rollout"]

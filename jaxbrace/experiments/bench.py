@@ -646,26 +646,31 @@ def _targets(res):
     peers = res["peers"]
     t = []
 
-    def add(name, value, limit, sense, unit=""):
+    def add(name, value, limit, sense, unit="", pairs=None):
         met = None if value is None else (value <= limit if sense == "<=" else value >= limit)
         t.append(dict(target=name, value=value, limit=limit, sense=sense, met=met, unit=unit))
+        if pairs is not None:  # a median of per-pair ratios: does every pair agree with it?
+            t[-1]["pairs_range"] = [pairs["min"], pairs["max"]]
+            t[-1]["every_pair"] = pairs["max"] <= limit if sense == "<=" else pairs["min"] >= limit
 
     # the ratio targets read the medians of per-pair ratios (`_paired`), not ratios of medians
-    add("single step / MuJoCo C open-loop Euler step",
-        res["single"]["paired_with_mujoco_euler"]["ratio"]["median"], 3.0, "<=", "x")
+    single_pairs = res["single"]["paired_with_mujoco_euler"]["ratio"]
+    add("single step / MuJoCo C open-loop Euler step", single_pairs["median"], 3.0, "<=", "x", single_pairs)
     add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
     nb = peers["numba"].get("us_per_step")
     add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
     b1000 = sorted((b for b in res["batched"] if b["patients"] == 1000), key=lambda b: b["wall_s"])
     if b1000:  # the faster of jax.vmap and jb.vmap_minor (a bench.json of before 2026-12-18 has one)
         how = f" ({b1000[0]['batching']})" if "batching" in b1000[0] else ""
+        pairs = b1000[0]["ratio_to_adjacent_mujoco_euler"]
         add(f"batched (1000, all cores{how}) wall per patient-step / MuJoCo C Euler step",
-            b1000[0]["ratio_to_adjacent_mujoco_euler"]["median"], 0.5, "<=", "x")
+            pairs["median"], 0.5, "<=", "x", pairs)
         if b1000[0]["n_steps"] == 4000:
             add(f"Monte Carlo 1000 x 4000 wall{how}", b1000[0]["wall_s"], 12.0, "<=", "s")
     g = res["gradients"]["modes"]
     add("reverse-mode gradient (checkpointed) / forward rollout",
-        g["reverse, checkpointed"]["multiple_of_forward"], 3.0, "<=", "x")
+        g["reverse, checkpointed"]["multiple_of_forward"], 3.0, "<=", "x",
+        g["reverse, checkpointed"].get("paired_with_forward"))
     mem = res["gradients"].get("memory")
     if mem and mem["xla_bytes"] is not None:
         add(f"gradient memory, {mem['patients']} patients x {mem['n_steps']} steps (XLA buffers)",
@@ -843,6 +848,9 @@ def _readme(res):
             met = "not measured"
         elif t["met"]:
             met = "yes"
+            if not t.get("every_pair", True):  # the load moved some pairs across the limit
+                lo, hi = t["pairs_range"]
+                met = f"yes in the median; not in every pair ({_fmt(lo)}-{_fmt(hi)} {t['unit']})"
         else:
             factor = t["value"] / t["limit"] if t["sense"].startswith("<") else t["limit"] / t["value"]
             met = f"**no**, by {factor:.2f}x"
