@@ -142,6 +142,8 @@ def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: Sensor
     with STATUS_DIVERGED (the remaining records repeat the last state). safety, faults: the
     safety monitor and injected faults of `simulate` (`SimParams.safety`, `.faults`).
     """
+    if isinstance(n_steps, bool) or not isinstance(n_steps, (int, np.integer)) or n_steps < 1:
+        raise ValueError(f"run_closed_loop: n_steps must be a positive integer, got {n_steps!r}")
     if abs(plant.dt - controller.dt) > 1e-15:
         raise ValueError(f"plant dt {plant.dt} differs from the controller's dt {controller.dt}")
     p_max = DEFAULT_MAX_PRESSURE_KPA if safety is None else safety.max_pressure_kpa

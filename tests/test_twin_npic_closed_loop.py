@@ -86,3 +86,10 @@ def test_a_failing_plant_ends_the_run_as_diverged(setup, how):
         np.testing.assert_array_equal(a[:row + 1], b[:row + 1])
         np.testing.assert_array_equal(a[row:], np.broadcast_to(a[row], a[row:].shape))
     np.testing.assert_array_equal(tr.t, np.arange(n) * scenario.dt)
+
+
+@pytest.mark.parametrize("n_steps", [0, -3, 2.5, True])
+def test_run_closed_loop_rejects_a_non_positive_or_non_integer_horizon(setup, n_steps):
+    params, scenario = setup
+    with pytest.raises(ValueError, match="n_steps must be a positive integer"):
+        _mujoco_run(params, scenario, n_steps)
