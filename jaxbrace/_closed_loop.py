@@ -74,6 +74,9 @@ class _Row(NamedTuple):
                    np.asarray(STATUS_OK), zero)
 
 
+_ROW_PACKING = packing_of(_Row.zeros())  # a record row as the period program returns it
+
+
 class _Carry(NamedTuple):
     sensors: SensorState
     controller: ControllerState
@@ -128,7 +131,7 @@ def _period_program(fixed_flat, carry_flat, truth: Signals, k, plant_failed, *, 
     sstate, cstate, guard, row = _control(fixed, layout, carry.sensors, carry.controller, carry.guard, truth, k)
     new_carry = _Carry(sstate, cstate, guard, status, row)
     host = jnp.concatenate([row.tau, status[None].astype(row.tau.dtype)])
-    return carry_packing.pack(new_carry), host, packing_of(last).pack(last)
+    return carry_packing.pack(new_carry), host, _ROW_PACKING.pack(last)
 
 
 def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: SensorParams,
@@ -153,20 +156,23 @@ def run_closed_loop(plant, controller: Controller, n_steps: int, sensors: Sensor
     fixed_flat = fixed_packing.pack(fixed, xp=np)  # on the host: no device operation per leaf
     state, truth = plant.init()
     carry = _initial_carry(fixed_flat, truth, layout=layout, fixed_packing=fixed_packing)
+    carry_packing = packing_of(carry)
     period = partial(_period_program, fixed_flat, layout=layout, fixed_packing=fixed_packing,
-                     carry_packing=packing_of(carry))
-    carry, host, _ = period(packing_of(carry).pack(carry), truth, 0, False)  # period 0: no last step
+                     carry_packing=carry_packing)
+    carry, host, _ = period(carry_packing.pack(carry), truth, 0, False)  # period 0: no last step
+    host = np.asarray(host)  # the one wait per period: the plant needs tau now
     rows, extras = [], []
     for k in range(n_steps):
         extras.append(plant.extras(state) if hasattr(plant, "extras") else {})
         failed = False
         try:
-            state, truth = plant.step(state, np.asarray(host)[:18])
+            state, truth = plant.step(state, host[:18])
         except FloatingPointError:
             failed = True  # truth stays the one before the step
         carry, host, row = period(carry, truth, k + 1, failed)  # ends row k (the last: wasted period n)
+        host = np.asarray(host)
         rows.append(row)
-        if int(np.asarray(host)[18]) == STATUS_DIVERGED:
+        if int(host[18]) == STATUS_DIVERGED:
             break
     return ClosedLoopRun(_trajectory(np.stack([np.asarray(r) for r in rows]), n_steps, controller.dt),
                          _extras(extras, n_steps))
@@ -176,7 +182,7 @@ def _trajectory(rows, n_steps: int, dt: float) -> Trajectory:
     """The Trajectory of the packed rows (m, W), m <= n_steps: a run that diverged at its
     last row repeats that row to n_steps."""
     rows = np.concatenate([rows, np.repeat(rows[-1:], n_steps - len(rows), axis=0)])
-    r = packing_of(_Row.zeros()).unpack(rows)
+    r = _ROW_PACKING.unpack(rows)
     return Trajectory(t=np.arange(n_steps) * dt, x=r.q[:, 0::6], x_desired=r.x_desired, x_virtual=r.x_virtual,
                       force=r.force, theta_hat=r.theta_hat, tau_abs_max=r.tau_abs_max,
                       stroke_abs_max=r.stroke_abs_max, status=r.status, flags=r.flags,

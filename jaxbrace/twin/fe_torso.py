@@ -244,32 +244,38 @@ def fe_model(brace: Brace, shape: TorsoShape = TorsoShape(), params: FEParams = 
     return model, info
 
 
+def _pad_contacts(model, data, pad_geoms):
+    """The contacts in `data` that touch a pad, in the order MuJoCo lists them: (contact
+    indices (m,), their pad (m,), the sign (m,) that turns MuJoCo's contact force into the
+    force of the torso on the pad)."""
+    pad_of = np.full(model.ngeom, -1)
+    pad_of[np.asarray(pad_geoms, dtype=int)] = np.arange(len(pad_geoms))
+    geoms = np.asarray(data.contact.geom).reshape(-1, 2)
+    on_first = pad_of[geoms[:, 0]] >= 0
+    pad = np.where(on_first, pad_of[geoms[:, 0]], pad_of[geoms[:, 1]])
+    touching = np.nonzero(pad >= 0)[0]
+    # MuJoCo's force acts on geom2 (the frame's normal points from geom1 to geom2): on a pad
+    # that is geom1 it is the opposite.
+    return touching, pad[touching], np.where(on_first[touching], -1.0, 1.0)
+
+
 def pad_contact_distances(model, data, pad_geoms):
     """(n,) `contact.dist` (m, < 0 = penetration) of every pad-torso contact in `data`."""
-    pads = set(int(g) for g in pad_geoms)
-    return np.array([data.contact[i].dist for i in range(data.ncon)
-                     if int(data.contact[i].geom[0]) in pads or int(data.contact[i].geom[1]) in pads])
+    touching, _, _ = _pad_contacts(model, data, pad_geoms)
+    return np.asarray(data.contact.dist).reshape(-1)[touching]
 
 
 def pad_contact_forces(model, data, pad_geoms):
     """(n_pads, 3) world force that the torso exerts on each pad (sum over its contacts, in
     the order MuJoCo lists them)."""
-    pad_of = np.full(model.ngeom, -1)
-    pad_of[np.asarray(pad_geoms, dtype=int)] = np.arange(len(pad_geoms))
-    geoms = np.asarray(data.contact.geom).reshape(-1, 2)
-    on_first = pad_of[geoms[:, 0]] >= 0
-    # MuJoCo's force acts on geom2 (the frame's normal points from geom1 to geom2): on a pad
-    # that is geom1 it is the opposite.
-    pad = np.where(on_first, pad_of[geoms[:, 0]], pad_of[geoms[:, 1]])
-    sign = np.where(on_first, -1.0, 1.0)
-    out = np.zeros((len(pad_geoms), 3))
-    touching = np.nonzero(pad >= 0)[0]
+    touching, pad, sign = _pad_contacts(model, data, pad_geoms)
     local = np.zeros((len(touching), 6))  # [normal, two tangential, three torsional] per contact
     for row, i in enumerate(touching):  # one call per pad contact (a few dozen)
         mujoco.mj_contactForce(model, data, int(i), local[row])
     frames = np.asarray(data.contact.frame).reshape(-1, 3, 3)[touching]  # rows: the frame's axes
     world = np.matmul(np.swapaxes(frames, 1, 2), local[:, :3, None])[..., 0]
-    np.add.at(out, pad[touching], sign[touching, None] * world)  # in contact order
+    out = np.zeros((len(pad_geoms), 3))
+    np.add.at(out, pad, sign[:, None] * world)  # in contact order
     return out
 
 
