@@ -14,8 +14,11 @@ import jaxbrace as jb  # noqa: E402
 # The suite compiles far more than it runs: XLA's older CPU loop emitter (jb.use_fast_compile;
 # subprocesses inherit it through XLA_FLAGS), set before the backend starts (pytest_configure).
 jb.use_fast_compile(True)
-# LLVM optimisation level for the default suite (its XLA flag, read when the backend starts).
-FAST_SUITE_FLAG = "--xla_backend_optimization_level=0"
+# The default suite's XLA flags (read when the backend starts): LLVM optimisation level 0, and
+# XLA CPU's FAST_COMPILE preset (the rollout's own, `jb.rollout_compiler_options`, here for every
+# program: it fuses less, which XLA compiles in less time).
+FAST_SUITE_FLAGS = {"xla_backend_optimization_level": "0",
+                    "xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"}
 
 
 def pytest_configure(config):
@@ -23,11 +26,14 @@ def pytest_configure(config):
     # programs: unoptimised machine code (LLVM -O0) compiles in about 40 % less time and runs
     # ~10x slower: 2 min 41 s against 4 min 20 s for the suite (2026-12-18, 2 cores, loaded).
     # Its round-off differs from -O2's in the last bits (as the older emitter's does), which
-    # every test's tolerance covers. The slow tests run long jobs and keep XLA's default.
-    # A user's XLA_FLAGS that sets the level is left as it is.
+    # every test's tolerance covers. The FAST_COMPILE preset takes another ~14 % off the
+    # suite's XLA compile time (its backend compiles: 215 -> 185 s of the two workers' time,
+    # 2026-12-21). The slow tests run long jobs and keep XLA's defaults. A flag that the
+    # user's XLA_FLAGS sets is left as it is.
     flags = os.environ.get("XLA_FLAGS", "")
-    if config.option.markexpr == "not slow" and "xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {FAST_SUITE_FLAG}".strip()
+    if config.option.markexpr == "not slow":
+        added = [f"--{name}={value}" for name, value in FAST_SUITE_FLAGS.items() if name not in flags]
+        os.environ["XLA_FLAGS"] = " ".join([flags, *added]).strip()
     # Two XLA CPU devices, as the command-line jobs use (one per core on CI), so that the
     # tests run the sharded batch path; unsharded computations stay on device 0. This
     # starts the backend, so it comes after every flag.

@@ -11,8 +11,10 @@ from jaxbrace import _simulate
 from jaxbrace._devices import ROLLOUT_PRESET_ENV
 from jaxbrace.experiments.bench import benchmark_case
 
-# as the command line compiles: XLA's default CPU emitters (the suite itself uses the older one)
+# as the command line compiles: XLA's default CPU emitters and its default pipeline (the suite
+# itself uses the older emitter and the FAST_COMPILE preset, tests/conftest.py)
 CLI_EMITTERS = {"xla_cpu_use_fusion_emitters": True}
+DEFAULT_PIPELINE = {"xla_cpu_opt_preset": "CPU_OPT_PRESET_DEFAULT"}
 
 
 def _compiled(scenario, params, **jit_options):
@@ -25,7 +27,7 @@ def test_the_preset_program_computes_the_default_values_bit_for_bit():
     _, params, scenario = benchmark_case()
     scenario = scenario._replace(controller="pic", n_steps=300)
     preset = _compiled(scenario, params, compiler_options=jb.rollout_compiler_options())
-    default = _compiled(scenario, params)
+    default = _compiled(scenario, params, compiler_options=DEFAULT_PIPELINE)
     assert preset.as_text().count("fusion(") > default.as_text().count("fusion(")  # the preset is in effect
     got, want = preset(params), default(params)
     assert int(want.status[-1]) == jb.STATUS_OK
