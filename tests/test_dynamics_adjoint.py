@@ -86,12 +86,13 @@ def test_unused_outputs_and_an_undifferentiated_brace(brace, rng):
     def lengths_loss(fn, b, a):
         return jnp.sum(fn(b, a, qd).lengths ** 2)  # M, the bias and J unused
 
-    want = jax.jit(jax.grad(lambda b, a: lengths_loss(_by_jax, b, a), (0, 1)))(brace, q)
-    got = jax.jit(jax.grad(lambda b, a: lengths_loss(_written_out, b, a), (0, 1)))(brace, q)
+    # each gradient traced once: its equations are counted, then it is compiled and run
+    want = jax.jit(jax.grad(lambda b, a: lengths_loss(_by_jax, b, a), (0, 1))).trace(brace, q)
+    with_brace = jax.jit(jax.grad(lambda b, a: lengths_loss(_written_out, b, a), (0, 1))).trace(brace, q)
+    q_only = jax.jit(jax.grad(lambda b, a: lengths_loss(_written_out, b, a), 1)).trace(brace, q)
+    want, got, got_q = (t.lower().compile()(brace, q) for t in (want, with_brace, q_only))
     assert _relative_error(jax.tree.leaves(got), jax.tree.leaves(want)) < 1e-13
-    got_q = jax.jit(jax.grad(lambda a: lengths_loss(_written_out, brace, a)))(q)
     assert _relative_error([got_q], [want[1]]) < 1e-13
-    q_only, with_brace = (traced_equations(jax.make_jaxpr(
-        jax.grad(lambda b, a: lengths_loss(_written_out, b, a), argnums))(brace, q).jaxpr)
-        for argnums in (1, (0, 1)))
+    # with the brace not differentiated, its pullback is not traced
+    q_only, with_brace = (traced_equations(t.jaxpr.jaxpr) for t in (q_only, with_brace))
     assert q_only < 0.8 * with_brace, (q_only, with_brace)
