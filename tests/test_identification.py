@@ -8,6 +8,9 @@ import pytest
 import jaxbrace as jb
 
 N_STEPS = 300
+# jitted (as the patient jobs call it, inside their batches): eagerly each of its ~50
+# operations would be compiled and dispatched on its own
+_least_squares = jax.jit(jb.identify_least_squares, static_argnames=("offset",))
 
 
 def _reference(amplitude=0.016, duration=0.15):
@@ -35,26 +38,26 @@ def _true(torso):
 
 def test_least_squares_recovers_noise_free_parameters(calibration):
     p, _, rec = calibration
-    ident = jb.identify_least_squares(rec)
+    ident = _least_squares(rec)
     np.testing.assert_allclose(ident.theta, _true(p.torso), rtol=1e-6)
-    with_offset = jb.identify_least_squares(rec, offset=True)
+    with_offset = _least_squares(rec, offset=True)
     np.testing.assert_allclose(with_offset.theta, _true(p.torso), rtol=1e-6)
     assert np.all(np.abs(with_offset.offset) < 1e-6)
 
 
 def test_fisher_standard_errors_scale_with_the_noise_and_flag_the_mass(calibration):
     _, _, rec = calibration
-    a = jb.identify_least_squares(rec, noise_std=1.0)
-    b = jb.identify_least_squares(rec, noise_std=4.0)
+    a = _least_squares(rec, noise_std=1.0)
+    b = _least_squares(rec, noise_std=4.0)
     np.testing.assert_allclose(b.stderr, 4 * a.stderr, rtol=1e-12)
     np.testing.assert_allclose(np.diagonal(a.correlation, axis1=-2, axis2=-1), 1.0, rtol=1e-9)
     assert np.all(np.asarray(a.condition) >= 1.0)
     assert np.all(a.identifiable[:, 2])  # K from a 16 mm move at 1 N
     # a 100x smaller move: 100x the standard errors, and at 50 N of noise M is not identifiable
     small = rec._replace(q=rec.q * 0.01, qd=rec.qd * 0.01, force=rec.force * 0.01)
-    np.testing.assert_allclose(jb.identify_least_squares(small, noise_std=1.0).stderr, 100 * a.stderr,
+    np.testing.assert_allclose(_least_squares(small, noise_std=1.0).stderr, 100 * a.stderr,
                                rtol=1e-6)
-    assert not np.any(jb.identify_least_squares(rec, noise_std=50.0).identifiable[:, 0])
+    assert not np.any(_least_squares(rec, noise_std=50.0).identifiable[:, 0])
 
 
 def test_online_torso_rls_recovers_noise_free_parameters(calibration):

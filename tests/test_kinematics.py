@@ -8,6 +8,8 @@ import jaxbrace as jb
 
 # jitted as the tests evaluate them (tests/conftest.py)
 leg_lengths, jacobian = jax.jit(jb.leg_lengths), jax.jit(jb.jacobian)
+forward_kinematics = jax.jit(jb.forward_kinematics, static_argnames=("max_iter",))
+platform_condition_numbers = jax.jit(jb.platform_condition_numbers)
 
 # Leg lengths at the home pose from the repaired Table 2 (mm), also in results/home_pose.md.
 HOME_LENGTHS_MM = [
@@ -61,10 +63,9 @@ def test_jacobian_is_block_lower_bidiagonal(brace, rng):
 
 
 def test_forward_kinematics_round_trip(brace, rng):
-    fk = jax.jit(jb.forward_kinematics)
     for _ in range(10):
         q = random_pose(rng)
-        result = fk(brace, leg_lengths(brace, jnp.asarray(q)))
+        result = forward_kinematics(brace, leg_lengths(brace, jnp.asarray(q)))
         assert int(result.status) == jb.FK_CONVERGED
         assert result.iterations < 10
         np.testing.assert_allclose(result.q, q, atol=1e-10)
@@ -72,19 +73,19 @@ def test_forward_kinematics_round_trip(brace, rng):
 
 def test_forward_kinematics_reports_iteration_cap(brace, rng):
     q = random_pose(rng)
-    result = jb.forward_kinematics(brace, leg_lengths(brace, jnp.asarray(q)), max_iter=1)
+    result = forward_kinematics(brace, leg_lengths(brace, jnp.asarray(q)), max_iter=1)
     assert int(result.status) == jb.FK_NOT_CONVERGED
     assert result.residual > 1e-12
 
 
 def test_forward_kinematics_reports_unreachable_lengths(brace):
     # Legs of 1 cm cannot be reached: the iteration must not claim convergence.
-    result = jb.forward_kinematics(brace, jnp.full(18, 0.01))
+    result = forward_kinematics(brace, jnp.full(18, 0.01))
     assert int(result.status) in (jb.FK_NOT_CONVERGED, jb.FK_SINGULAR)
 
 
 def test_forward_kinematics_reports_singular_jacobian(brace):
-    result = jb.forward_kinematics(brace, brace.home_lengths + 0.01, max_condition=1.0)
+    result = forward_kinematics(brace, brace.home_lengths + 0.01, max_condition=1.0)
     assert int(result.status) == jb.FK_SINGULAR
 
 
@@ -98,5 +99,5 @@ def test_forward_kinematics_vmaps(brace, rng):
 
 @pytest.mark.parametrize("k", [0, 1, 2])
 def test_platforms_well_conditioned_at_home(brace, k):
-    conds = np.asarray(jb.platform_condition_numbers(brace, jnp.zeros(18)))
+    conds = np.asarray(platform_condition_numbers(brace, jnp.zeros(18)))
     assert 1 <= conds[k] < 100

@@ -70,10 +70,11 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     )
 
     q = jnp.asarray(random_pose(rng))
-    jac = jb.jacobian(brace, q)
-    mass = jb.mass_matrix(brace, q) + jnp.diag(torso.mass.reshape(-1))
+    # jitted: eagerly, every primitive of the model and of the unrolled eliminations would be
+    # compiled and dispatched on its own
+    jac = jax.jit(jb.jacobian)(brace, q)
+    mass = jax.jit(jb.mass_matrix)(brace, q) + jnp.diag(torso.mass.reshape(-1))
     f = jnp.asarray(rng.normal(size=18))
-    # jitted: eagerly, every primitive of the unrolled eliminations is dispatched on its own
     np.testing.assert_allclose(jax.jit(solve_block_lower_bidiagonal_transpose)(jac, f),
                                np.linalg.solve(np.asarray(jac).T, f), rtol=1e-11, atol=1e-12)
     np.testing.assert_allclose(jax.jit(solve_block_tridiagonal_spd)(mass, f), np.linalg.solve(mass, f),
@@ -104,7 +105,7 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     # the batched Gauss-Jordan pivots: a zero leading entry
     a = np.array([[[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]]] * 2)
     b = np.ones((2, 3, 2))
-    np.testing.assert_allclose(gauss_jordan(a, b), np.linalg.solve(a, b), rtol=1e-12)
+    np.testing.assert_allclose(jax.jit(gauss_jordan)(a, b), np.linalg.solve(a, b), rtol=1e-12)
 
 
 def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):

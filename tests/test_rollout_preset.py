@@ -40,7 +40,8 @@ def test_simulate_inside_a_transformation_traces_the_plain_rollout():
     # JAX refuses compiler options on a nested jit: this would raise if simulate passed them on
     _, params, scenario = benchmark_case()
     scenario = scenario._replace(controller="pic", n_steps=20)
-    batched = jax.vmap(lambda s: jb.simulate(params._replace(seed=s), scenario)[1].position_mpe)(
+    # (jitted: an eager vmap would run the metrics operation by operation)
+    batched = jax.jit(jax.vmap(lambda s: jb.simulate(params._replace(seed=s), scenario)[1].position_mpe))(
         np.arange(2, dtype=np.uint32))
     assert batched.shape == (2, 3) and np.all(np.isfinite(batched))
 

@@ -135,10 +135,11 @@ def test_run_flags_estimator_and_nonfinite():
                          tau_abs_max=np.zeros(n), stroke_abs_max=np.zeros(n), status=np.zeros(n, int),
                          flags=flags, pressure_kpa=np.zeros(n))
     ctrl = jb.load_setup().params.controller
-    m = jb.compute_metrics(jax.tree.map(jnp.asarray, traj), ctrl, jnp.full(3, -0.012))
+    compute_metrics = jax.jit(jb.compute_metrics)  # eagerly, ~60 operations one by one
+    m = compute_metrics(jax.tree.map(jnp.asarray, traj), ctrl, jnp.full(3, -0.012))
     assert jb.flag_names(m.status_flags) == ("estimator unphysical", "estimator covariance pinned")
     assert bool(jb.is_valid(m)) and int(m.status) == jb.STATUS_OK
-    m0 = jb.compute_metrics(jax.tree.map(jnp.asarray, traj), ctrl, jnp.zeros(3))  # zero move: inf error
+    m0 = compute_metrics(jax.tree.map(jnp.asarray, traj), ctrl, jnp.zeros(3))  # zero move: inf error
     assert m0.status_flags & jb.FLAG_NONFINITE_METRIC and not bool(jb.is_valid(m0))
 
 

@@ -32,18 +32,21 @@ def _random_state(rng, rot=3e-2):
 def test_conversions_and_free_joint_convention(models):
     """qpos/qvel round trip, and qvel = [world linear, BODY angular] by finite differences."""
     brace, _, _ = models
+    # jitted: eagerly each conversion's operations would be compiled and dispatched one by one
+    q_to_qpos, qd_to_qvel, qpos_to_q, qvel_to_qd = (
+        jax.jit(f) for f in (twin.q_to_qpos, twin.qd_to_qvel, twin.qpos_to_q, twin.qvel_to_qd))
     rng = np.random.default_rng(0)
     m = twin.build_model(brace)
     for _ in range(3):
         q, qd = _random_state(rng, rot=0.3)
-        qpos, qvel = np.asarray(twin.q_to_qpos(brace, q)), np.asarray(twin.qd_to_qvel(q, qd))
-        np.testing.assert_allclose(twin.qpos_to_q(brace, qpos), q, atol=1e-14)
-        np.testing.assert_allclose(twin.qvel_to_qd(q, qvel), qd, atol=1e-13)
+        qpos, qvel = np.asarray(q_to_qpos(brace, q)), np.asarray(qd_to_qvel(q, qd))
+        np.testing.assert_allclose(qpos_to_q(brace, qpos), q, atol=1e-14)
+        np.testing.assert_allclose(qvel_to_qd(q, qvel), qd, atol=1e-13)
         h = 1e-6
         plus, minus = qpos.copy(), qpos.copy()
         mujoco.mj_integratePos(m, plus, qvel, h)
         mujoco.mj_integratePos(m, minus, qvel, -h)
-        fd = (np.asarray(twin.qpos_to_q(brace, plus)) - np.asarray(twin.qpos_to_q(brace, minus))) / (2 * h)
+        fd = (np.asarray(qpos_to_q(brace, plus)) - np.asarray(qpos_to_q(brace, minus))) / (2 * h)
         np.testing.assert_allclose(fd, qd, atol=1e-8)
 
 
@@ -54,9 +57,9 @@ def test_tendon_lengths_are_leg_lengths(models):
     q, qd = _random_state(np.random.default_rng(1))
     twin.set_state(brace, d, q, qd)
     mujoco.mj_forward(m, d)
-    np.testing.assert_allclose(d.ten_length, jb.leg_lengths(brace, q), atol=1e-15)
+    np.testing.assert_allclose(d.ten_length, jax.jit(jb.leg_lengths)(brace, q), atol=1e-15)
     # d length/dt from MuJoCo's tendon Jacobian equals J(q) qd.
-    np.testing.assert_allclose(d.ten_velocity, jb.jacobian(brace, q) @ qd, atol=1e-13)
+    np.testing.assert_allclose(d.ten_velocity, jax.jit(jb.jacobian)(brace, q) @ qd, atol=1e-13)
 
 
 def test_accelerations_random_states(models):
