@@ -62,6 +62,7 @@ def _fast_compile_probe(**env_changes):
     return out[0] == "True", out[1] == "True", int(out[2]), " ".join(out[3:]).strip("'")
 
 
+@pytest.mark.slow  # three fresh processes, each starting JAX (~10 s on 2 cores)
 def test_fast_compile_sets_the_flag_once_and_respects_the_user_s_choice():
     flag = f"--{jb._devices.FAST_COMPILE_FLAG}=false"
     # default (the command line): XLA's default emitters, XLA_FLAGS untouched; asking for the

@@ -22,6 +22,7 @@ def _compiled(scenario, params, **jit_options):
     return rollout.lower(params, scenario).compile(compiler_options=CLI_EMITTERS)
 
 
+@pytest.mark.slow  # two rollouts compiled with the command line's emitters (10-16 s on 2 cores)
 @pytest.mark.skipif(not jb.rollout_compiler_options(), reason="no preset for this jaxlib")
 def test_the_preset_program_computes_the_default_values_bit_for_bit():
     _, params, scenario = benchmark_case()
