@@ -26,8 +26,8 @@ def pytest_configure(config):
     # programs: unoptimised machine code (LLVM -O0) compiles in about 40 % less time and runs
     # ~10x slower: 2 min 41 s against 4 min 20 s for the suite (2026-12-18, 2 cores, loaded).
     # Its round-off differs from -O2's in the last bits (as the older emitter's does), which
-    # every test's tolerance covers. The FAST_COMPILE preset takes another ~14 % off the
-    # suite's XLA compile time (its backend compiles: 215 -> 185 s of the two workers' time,
+    # every test's tolerance covers. The FAST_COMPILE preset takes another ~12 % off the
+    # suite's XLA compile time (its backend compiles: 215 -> 188 s of the two workers' time,
     # 2026-12-21). The slow tests run long jobs and keep XLA's defaults. A flag that the
     # user's XLA_FLAGS sets is left as it is.
     flags = os.environ.get("XLA_FLAGS", "")
