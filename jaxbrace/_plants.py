@@ -141,10 +141,9 @@ class MujocoPlant:
 def _mujoco_signals(brace: Brace, torso: Torso, qpos, qvel, qd_prev, dt) -> Signals:
     """The analytic torso plant's truth at a MuJoCo state (qpos (21,), qvel (18,)): our q, qd
     and the torso wrench with the mean acceleration since qd_prev (18,) over dt (s)."""
-    from .twin.convert import qpos_to_q, qvel_to_qd
+    from .twin.convert import state_from_mujoco
 
-    q = qpos_to_q(brace, qpos)
-    qd = qvel_to_qd(q, qvel)
+    q, qd = state_from_mujoco(brace, qpos, qvel)
     return Signals(q, qd, torso_wrench(torso, q, qd, (qd - qd_prev) / dt))
 
 
@@ -153,14 +152,14 @@ def _fe_signals(brace: Brace, qpos, qvel, pad_pos, ring_pos, pad_force, moments:
     """The FE plant's truth at a MuJoCo state: our q, qd and the wrench of the pads' forces
     (`_pads_to_wrench`; moments=False: the moment channels read 0). pad_pos (18, 3), ring_pos
     (3, 3) and pad_force (18, 3) as in `_pads_to_wrench`."""
-    from .twin.convert import qpos_to_q, qvel_to_qd
+    from .twin.convert import state_from_mujoco
 
-    q = qpos_to_q(brace, qpos)
+    q, qd = state_from_mujoco(brace, qpos, qvel)
     wrench = _pads_to_wrench(q.reshape(3, 6)[:, 3:], pad_pos.reshape(3, 6, 3), ring_pos,
                              pad_force.reshape(3, 6, 3))
     if not moments:  # a force sensor per ring: the moment channels read 0
         wrench = wrench.reshape(3, 6).at[:, 3:].set(0.0).reshape(18)
-    return Signals(q, qvel_to_qd(q, qvel), wrench)
+    return Signals(q, qd, wrench)
 
 
 def _pads_to_wrench(theta, pad_pos, ring_pos, pad_force):

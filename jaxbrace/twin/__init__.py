@@ -10,6 +10,7 @@ from .convert import qacc_to_qdd as qacc_to_qdd
 from .convert import qd_to_qvel as qd_to_qvel
 from .convert import qpos_to_q as qpos_to_q
 from .convert import qvel_to_qd as qvel_to_qd
+from .convert import state_from_mujoco as state_from_mujoco
 from .convert import torso_world_wrench as torso_world_wrench
 from .convert import torso_xfrc as torso_xfrc
 from .mjcf import brace_mjcf as brace_mjcf

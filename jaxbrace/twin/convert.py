@@ -61,6 +61,12 @@ def qpos_to_q(brace: Brace, qpos):
     ).reshape(18)
 
 
+def state_from_mujoco(brace: Brace, qpos, qvel):
+    """(q (18,), qd (18,)) of a MuJoCo state (qpos (21,), qvel (18,) of the three free joints)."""
+    q = qpos_to_q(brace, qpos)
+    return q, qvel_to_qd(q, qvel)
+
+
 def qd_to_qvel(q, qd):
     """(18,) q, qd -> (18,) MuJoCo qvel: w_b = R^T J_l(theta) dtheta/dt."""
     q, qd = jnp.asarray(q).reshape(3, 6), jnp.asarray(qd).reshape(3, 6)

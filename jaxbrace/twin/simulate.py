@@ -25,7 +25,7 @@ from mujoco import mjx
 
 from .._types import Brace, State, Torso
 from .convert import (
-    q_to_qpos, qacc_to_qdd, qd_to_qvel, qpos_to_q, qvel_to_qd, quat_from_rotvec,
+    q_to_qpos, qacc_to_qdd, qd_to_qvel, quat_from_rotvec, state_from_mujoco,
     torso_world_wrench, torso_xfrc, wrench_to_qfrc,
 )
 from .mjcf import build_model
@@ -47,17 +47,13 @@ def _check_vec(name, x, n=18):
 
 @partial(jax.jit, static_argnames=())
 def _torso_qfrc(brace, torso, qpos, qvel):
-    q = qpos_to_q(brace, qpos)
-    return wrench_to_qfrc(qpos, torso_world_wrench(torso, q, qvel_to_qd(q, qvel)))
+    return wrench_to_qfrc(qpos, torso_world_wrench(torso, *state_from_mujoco(brace, qpos, qvel)))
 
 
 _torso_xfrc_jit = jax.jit(torso_xfrc, static_argnames=("nbody",))
 
 
-@jax.jit
-def _to_ours(brace, qpos, qvel):
-    q = qpos_to_q(brace, qpos)
-    return q, qvel_to_qd(q, qvel)
+_to_ours = jax.jit(state_from_mujoco)
 
 
 @jax.jit
@@ -285,8 +281,7 @@ def mjx_rollout(m, brace: Brace, torso: Torso | None, state0: State, taus, torso
         # integer fields, which a scan carry must not.
         qpos, qvel, time = carry
         d = mjx_step(m, d0.replace(qpos=qpos, qvel=qvel, time=time), brace, torso, tau, torso_mode)
-        q = qpos_to_q(brace, d.qpos)
-        return (d.qpos, d.qvel, d.time), (q, qvel_to_qd(q, d.qvel))
+        return (d.qpos, d.qvel, d.time), state_from_mujoco(brace, d.qpos, d.qvel)
 
     _, (qs, qds) = jax.lax.scan(body, carry, taus)
     return State(q=jnp.concatenate([state0.q[None], qs]), qd=jnp.concatenate([state0.qd[None], qds]))
