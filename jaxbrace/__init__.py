@@ -211,5 +211,6 @@ from ._devices import use_cpu_devices as use_cpu_devices
 from ._devices import use_compile_cache as use_compile_cache
 from ._devices import use_fast_compile as use_fast_compile
 from ._devices import rollout_compiler_options as rollout_compiler_options
+from ._devices import rollout_one_kernel as rollout_one_kernel
 from ._minor_batch import vmap_minor as vmap_minor
 from ._minor_batch import vmap_varying as vmap_varying

@@ -113,24 +113,50 @@ def use_fast_compile(on: bool | None = None) -> bool:
 # So only the rollout's own program, `jb.simulate` called on arrays, compiles with it;
 # inside another jit (a gradient, a batch) the outer program's options apply, as always in
 # JAX (which takes compiler options from the outermost jit only).
-# $JAXBRACE_ROLLOUT_PRESET="default" turns it off (`jb.simulate` reads it when jaxbrace is
-# imported).
+# $JAXBRACE_ROLLOUT_PRESET="default" turns it off; "one_kernel" keeps it and compiles the
+# rollout's loop as one function (`jaxbrace/_one_kernel.py`: a single rollout ~3x faster,
+# its compile ~1.7x longer, other round-off, so not the default: results/ stay bit for bit).
+# `jb.simulate` reads it when jaxbrace is imported.
 ROLLOUT_PRESET_ENV = "JAXBRACE_ROLLOUT_PRESET"
-_ROLLOUT_PRESETS = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT"}
+_ROLLOUT_PRESETS = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT",
+                    "one_kernel": "CPU_OPT_PRESET_FAST_COMPILE"}
 _OPT_PRESET_JAXLIB = ((0, 10),)  # jaxlib (major, minor) versions measured with the option
 
 
-def rollout_compiler_options() -> dict:
-    """XLA compiler options of the one-rollout program (`jax.jit(..., compiler_options=)`):
-    the FAST_COMPILE preset (see the comment above), or $JAXBRACE_ROLLOUT_PRESET's; {} with
-    a jaxlib it was not measured on. To compile your own jit of a rollout the same way:
-    `jax.jit(f, compiler_options=jb.rollout_compiler_options())`."""
+def _rollout_preset() -> str:
+    """$JAXBRACE_ROLLOUT_PRESET, checked (default "fast_compile")."""
     name = os.environ.get(ROLLOUT_PRESET_ENV, "fast_compile").strip().lower()
     if name not in _ROLLOUT_PRESETS:
         raise ValueError(f"${ROLLOUT_PRESET_ENV}: must be one of {sorted(_ROLLOUT_PRESETS)}, got {name!r}")
+    return name
+
+
+def rollout_compiler_options(one_kernel: bool | None = None) -> dict:
+    """XLA compiler options of the one-rollout program (`jax.jit(..., compiler_options=)`):
+    the FAST_COMPILE preset (see the comment above), or $JAXBRACE_ROLLOUT_PRESET's; {} with
+    a jaxlib it was not measured on. To compile your own jit of a rollout the same way:
+    `jax.jit(f, compiler_options=jb.rollout_compiler_options())`. one_kernel True: the
+    options of a one-kernel rollout (the FAST_COMPILE preset whatever the variable says:
+    with XLA's default pipeline the one-kernel loop ran 2x as long)."""
+    name = "one_kernel" if one_kernel else _rollout_preset()
     if _jaxlib_version() not in _OPT_PRESET_JAXLIB or name == "default":
         return {}
     return {"xla_cpu_opt_preset": _ROLLOUT_PRESETS[name]}
+
+
+def rollout_one_kernel() -> bool:
+    """Whether `jb.simulate` on arrays compiles its loop as one XLA CPU function:
+    $JAXBRACE_ROLLOUT_PRESET is "one_kernel" and jaxlib is a version it was measured on
+    (otherwise a warning, and the per-kernel program)."""
+    if _rollout_preset() != "one_kernel":
+        return False
+    if _jaxlib_version() not in _OPT_PRESET_JAXLIB:
+        import jaxlib
+
+        warnings.warn(f"${ROLLOUT_PRESET_ENV}=one_kernel: not measured with jaxlib {jaxlib.__version__}; "
+                      "the rollout compiles a kernel per operation", stacklevel=2)
+        return False
+    return True
 
 
 COMPILE_CACHE_ENV = "JAXBRACE_COMPILE_CACHE"  # a folder, or "off"

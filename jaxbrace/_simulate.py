@@ -49,11 +49,12 @@ from ._control import (
     controller_step,
     x_of,
 )
-from ._devices import rollout_compiler_options
+from ._devices import rollout_compiler_options, rollout_one_kernel
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
+from ._one_kernel import inlined, one_kernel_call
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -299,6 +300,12 @@ def loop_init(params: SimParams, scenario: Scenario) -> LoopState:
 @partial(jax.jit, static_argnames=("scenario",))
 def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     """Closed-loop rollout; after a divergence the records repeat the last sane state."""
+    return _trajectory(params, scenario)
+
+
+def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False) -> Trajectory:
+    """`simulate_trajectory`; one_kernel (static): its scan compiled as one XLA CPU function
+    (`_one_kernel`: faster single rollouts, longer compiles, other round-off)."""
     _check_scenario(scenario)
     check_reference(params.reference)
 
@@ -324,8 +331,15 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
         return jax.lax.scan(step, carry, (ks, noise))
 
+    def blocks(carry, ks):
+        return jax.lax.scan(inlined(block) if one_kernel else block, carry, ks)
+
     n, size = scenario.n_steps, _noise_block(scenario.n_steps, scenario.remat)
-    _, traj = jax.lax.scan(block, (rest0, carry0.status), jnp.arange(n).reshape(n // size, size))
+    ks = jnp.arange(n).reshape(n // size, size)
+    if one_kernel:
+        _, traj = one_kernel_call(blocks, (rest0, carry0.status), ks)
+    else:
+        _, traj = blocks((rest0, carry0.status), ks)
     traj = jax.tree.map(lambda x: x.reshape((n,) + x.shape[2:]), traj)
     # a plain (n, ...) record to every consumer: otherwise XLA may fuse the (blocks, block)
     # shape into a reduction over the steps and sum in an order that depends on the device
@@ -356,10 +370,17 @@ def _noise_block(n_steps: int, remat: bool = False) -> int:
 
 # `simulate_trajectory` compiled as a program of its own, with the rollout's XLA options
 # (`jb.rollout_compiler_options`: XLA's FAST_COMPILE preset, the same values in 0.7-0.8x the
-# time). JAX takes compiler options only from the outermost jit, so inside a transformation
-# (a gradient, a batch, the user's own jit) the plain `simulate_trajectory` is traced instead.
-_simulate_trajectory_alone = jax.jit(simulate_trajectory.__wrapped__, static_argnames=("scenario",),
-                                     compiler_options=rollout_compiler_options())
+# time), per-kernel (False) or with its scan as one function (True, `_one_kernel`). JAX takes
+# compiler options only from the outermost jit, so inside a transformation (a gradient, a
+# batch, the user's own jit) the plain `simulate_trajectory` is traced instead.
+def _compiled_alone(one_kernel: bool):
+    def simulate_trajectory(params, scenario):  # the program's name in XLA's logs and profiles
+        return _trajectory(params, scenario, one_kernel)
+    return jax.jit(simulate_trajectory, static_argnames=("scenario",),
+                   compiler_options=rollout_compiler_options(one_kernel))
+
+
+_simulate_trajectory_alone = {one_kernel: _compiled_alone(one_kernel) for one_kernel in (False, True)}
 
 
 def _rollout_metrics(traj: Trajectory, ctrl: ControllerParams, displacement):
@@ -374,14 +395,26 @@ def _rollout_metrics(traj: Trajectory, ctrl: ControllerParams, displacement):
 _rollout_metrics_alone = jax.jit(_rollout_metrics)
 
 
-def simulate(params: SimParams, scenario: Scenario):
+def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = None):
     """Closed-loop rollout and its metrics: returns (Trajectory, Metrics).
 
     jit-compiled (scenario static); differentiable and vmappable in params. Called on
     arrays (not inside a transformation), the rollout compiles with the rollout's own XLA
     options (`jb.rollout_compiler_options`) and its metrics as a second program.
+
+    one_kernel: compile the rollout's loop as one XLA CPU function instead of a kernel per
+    operation (a single rollout ~3x faster, its compile ~1.7x longer, the records other by
+    round-off: `jaxbrace._one_kernel`, results/bench). None: as $JAXBRACE_ROLLOUT_PRESET
+    says (`jb.rollout_one_kernel`, off unless "one_kernel") for a call on arrays, off inside
+    a transformation; True also inside your own jit. Measured for forward rollouts; a batch
+    gains nothing from it (results/bench).
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
-    traj = (simulate_trajectory if traced else _simulate_trajectory_alone)(params, scenario)
+    if one_kernel is None:
+        one_kernel = not traced and rollout_one_kernel()
+    if traced:
+        traj = _trajectory(params, scenario, one_kernel=True) if one_kernel else simulate_trajectory(params, scenario)
+    else:
+        traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
     metrics = _rollout_metrics if traced else _rollout_metrics_alone
     return traj, metrics(traj, params.controller, params.reference.displacement)

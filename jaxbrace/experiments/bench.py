@@ -194,6 +194,37 @@ def _opt_preset(make_jitted, arg, compiled, compile_s, n_per_call, pairs):
                 run_time_over_default=ratio)
 
 
+def _one_kernel(params, scenario, mujoco_loop, n_mujoco, pairs):
+    """The rollout with its scan compiled as one XLA CPU function (`jb.simulate(...,
+    one_kernel=True)`, opt-in: $JAXBRACE_ROLLOUT_PRESET=one_kernel), run alternately with
+    MuJoCo's loop: {"compile_s", "us_per_step", "paired_with_mujoco_euler", "records_max_rel_diff"
+    (the largest difference of a float record from the per-kernel program's, relative to
+    that record's largest magnitude), "position_mpe_max_rel_diff"}; {} on a jaxlib it was not
+    measured on."""
+    import jax
+
+    import jaxbrace as jb
+
+    options = jb.rollout_compiler_options(one_kernel=True)
+    if not options:
+        return {}
+    compiled, compile_s = _compile(jax.jit(lambda p: jb.simulate(p, scenario, one_kernel=True),
+                                           compiler_options=options), params)
+    got = jax.block_until_ready(compiled(params))
+    want = jb.simulate(params, scenario, one_kernel=False)  # the per-kernel program, as results/ runs it
+    n = scenario.n_steps
+    ours, theirs, ratio = _paired(lambda: jax.block_until_ready(compiled(params)), n, mujoco_loop, n_mujoco, pairs)
+    records = [(np.asarray(a, dtype=float), np.asarray(b, dtype=float))
+               for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(want[0]))
+               if np.asarray(b).dtype.kind == "f"]
+    rel = max(float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-300)) for a, b in records)
+    mpe_a, mpe_b = np.asarray(got[1].position_mpe), np.asarray(want[1].position_mpe)
+    return dict(compile_s=compile_s, us_per_step=float(np.median(ours)),
+                paired_with_mujoco_euler=dict(us_per_step=ours, mujoco_us_per_step=theirs, ratio=ratio),
+                records_max_rel_diff=rel,
+                position_mpe_max_rel_diff=float(np.max(np.abs(mpe_a - mpe_b) / np.abs(mpe_b))))
+
+
 def traced_equations(jaxpr, primitive: str | None = None) -> int:
     """Equations of a jaxpr, those of the jaxprs inside its equations (loop bodies, calls,
     custom rules) included: what JAX's transformations and lowering walk. primitive: count
@@ -438,6 +469,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
                                           fast_compile)
     res["single"]["opt_preset"] = _opt_preset(make_roll, params, compiled, compile_s, n1, size["pairs"])
+    res["single"]["one_kernel"] = _one_kernel(params, sc1, mujoco_euler, nm, size["pairs"])
     cold, warm = _persistent_cache_compile_s(n1)
     res["single"]["persistent_cache_compile_s"] = dict(first_process=cold, second_process=warm)
     log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
@@ -656,6 +688,11 @@ def _targets(res):
     # the ratio targets read the medians of per-pair ratios (`_paired`), not ratios of medians
     single_pairs = res["single"]["paired_with_mujoco_euler"]["ratio"]
     add("single step / MuJoCo C open-loop Euler step", single_pairs["median"], 3.0, "<=", "x", single_pairs)
+    one = res["single"].get("one_kernel")
+    if one:  # beside the target: the opt-in program that results/ does not use (other round-off)
+        pairs = one["paired_with_mujoco_euler"]["ratio"]
+        add("single step, one-kernel rollout (opt-in, `JAXBRACE_ROLLOUT_PRESET=one_kernel`) / MuJoCo C "
+            "open-loop Euler step", pairs["median"], 3.0, "<=", "x", pairs)
     add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
     nb = peers["numba"].get("us_per_step")
     add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
@@ -789,6 +826,28 @@ def _preset_text(s, bounds=False) -> str:
             + _against_default(r, "the preset's"))
 
 
+def _one_kernel_text(s, bounds=False) -> str:
+    """The rollout compiled as one XLA CPU function (README): a sentence for the rollout's
+    section, or (bounds) a clause for the bounds paragraph."""
+    e = s.get("one_kernel")
+    if not e:
+        return ""
+    if bounds:
+        return (f" (the same operations compiled into one function, the opt-in one-kernel rollout below, "
+                f"take {e['us_per_step']:.1f} us per step)")
+    r = e["paired_with_mujoco_euler"]["ratio"]
+    return (f"With its scan compiled as one XLA CPU function instead of a kernel per operation "
+            f"(`jb.simulate(..., one_kernel=True)`, `JAXBRACE_ROLLOUT_PRESET=one_kernel`, "
+            f"`jaxbrace/_one_kernel.py`), the same rollout takes {e['us_per_step']:.2f} us per step, "
+            f"{r['median']:.2f}x MuJoCo C's step (median of {r['pairs']} alternating pairs, "
+            f"{r['min']:.2f}-{r['max']:.2f}x), and {e['compile_s']:.2f} s to compile: the per-kernel program's "
+            "time is its launches. XLA emits that function with its older IR emitter, which rounds "
+            f"differently: the records move by up to {e['records_max_rel_diff']:.1e} of their largest "
+            f"magnitude and the position MPE by {e['position_mpe_max_rel_diff']:.1e} relative, which the "
+            "ill-conditioned results (the reproduction's high-K3 cells, the open-loop hold) would amplify "
+            "past issue 11's 1e-9, so `results/` and the command line keep the per-kernel program. ")
+
+
 def _own_forward_clause(g) -> str:
     """The forward loss compiled with the rollout's own preset against the default (README)."""
     r = g.get("forward_own_preset_over_forward")
@@ -862,7 +921,7 @@ def _readme(res):
         "",
         "What bounds the misses: the single step is "
         f"{s['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (this run's step "
-        f"time / its op count{_preset_text(s, bounds=True)}), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
+        f"time / its op count{_preset_text(s, bounds=True)}{_one_kernel_text(s, bounds=True)}), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
         "dgemm rate: the cost of launching each small operation, not arithmetic. MuJoCo C runs "
         "its whole step as one compiled C function. XLA runs the step's operations on its "
         "dataflow executor, concurrently, because some of its buffers exceed the 512 bytes under "
@@ -909,6 +968,7 @@ def _readme(res):
            if "persistent_cache_compile_s" in s else "")
         + _emitters_sentence(s, "the rollout")
         + _preset_text(s)
+        + _one_kernel_text(s)
         + f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
         + ", ".join(f"{k} {v}" for k, v in s["scan_body_ops"].items() if k != "total") + ").",
         "",

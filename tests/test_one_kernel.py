@@ -1,0 +1,75 @@
+"""`jb.simulate(..., one_kernel=True)`: the rollout's scan compiled as one XLA CPU function
+(`jaxbrace/_one_kernel.py`) computes what the per-kernel program computes, to round-off
+(its older IR emitter rounds differently: ~1e-15 relative on the pose, NPIC 10,000 steps)."""
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxbrace as jb
+from jaxbrace import _simulate
+from jaxbrace._devices import ROLLOUT_PRESET_ENV
+from jaxbrace.experiments.bench import benchmark_case
+
+MEASURED = bool(jb.rollout_compiler_options(one_kernel=True))  # a jaxlib the attributes were measured on
+
+
+def _noisy(params):
+    """Every sensor channel noisy and dropping out (the noise-block path of the scan)."""
+    channel = jb.ideal_channel()._replace(noise_std=jnp.full(18, 2e-4), dropout=jnp.asarray(0.1))
+    return params._replace(sensors=jb.SensorParams(channel, channel, channel._replace(noise_std=jnp.full(18, 0.5))))
+
+
+def _assert_same_rollout(got, want):
+    for name, a, b in zip(want._fields, got, want):
+        for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+            x, y = np.asarray(x), np.asarray(y)
+            if x.dtype.kind in "iub":  # status, flags: the same decisions
+                np.testing.assert_array_equal(x, y, err_msg=name)
+            else:
+                np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+@pytest.mark.parametrize("case", ["npic", "pic_noisy_rk4_full"])
+def test_the_one_kernel_rollout_computes_the_per_kernel_values(case):
+    _, params, scenario = benchmark_case()
+    scenario = scenario._replace(n_steps=300)
+    if case != "npic":
+        params = _noisy(params)
+        scenario = scenario._replace(controller="pic", integrator="rk4", record_full=True,
+                                     sensors=jb.SensorLayout(latency=(1, 0, 2), exact_state=False))
+    one = jax.jit(partial(_simulate._trajectory, one_kernel=True), static_argnames=("scenario",))
+    lowered = one.lower(params, scenario)
+    assert 'xla_cpu_small_call = "true"' in lowered.as_text()  # the scan is the marked call
+    compiled = lowered.compile()
+    assert 'xla_cpu_small_call="true"' in compiled.as_text()  # ... and XLA kept it out of line
+    got = compiled(params)
+    want = jax.jit(_simulate.simulate_trajectory.__wrapped__, static_argnames=("scenario",))(params, scenario)
+    assert int(want.status[-1]) == jb.STATUS_OK and np.any(np.asarray(want.force) != 0.0)
+    _assert_same_rollout(got, want)
+
+
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+def test_simulate_takes_one_kernel_inside_a_jit_and_a_batch():
+    _, params, scenario = benchmark_case()
+    scenario = scenario._replace(controller="pic", n_steps=20)
+    seeds = np.arange(2, dtype=np.uint32)
+    mpe = jax.jit(jax.vmap(lambda s: jb.simulate(params._replace(seed=s), scenario, one_kernel=True)[1].position_mpe))
+    plain = jax.jit(jax.vmap(lambda s: jb.simulate(params._replace(seed=s), scenario)[1].position_mpe))
+    np.testing.assert_allclose(np.asarray(mpe(seeds)), np.asarray(plain(seeds)), rtol=1e-9)
+
+
+def test_one_kernel_is_chosen_by_the_environment(monkeypatch):
+    monkeypatch.setenv(ROLLOUT_PRESET_ENV, "one_kernel")
+    assert jb.rollout_one_kernel() == MEASURED
+    assert jb.rollout_compiler_options() == jb.rollout_compiler_options(one_kernel=True)
+    for name in ("fast_compile", "default"):
+        monkeypatch.setenv(ROLLOUT_PRESET_ENV, name)
+        assert not jb.rollout_one_kernel()
+    monkeypatch.setenv(ROLLOUT_PRESET_ENV, "one-kernel")
+    with pytest.raises(ValueError, match=ROLLOUT_PRESET_ENV):
+        jb.rollout_one_kernel()
