@@ -406,8 +406,9 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     operation (a single rollout ~3x faster, its compile ~1.7x longer, the records other by
     round-off: `jaxbrace._one_kernel`, results/bench). None: as $JAXBRACE_ROLLOUT_PRESET
     says (`jb.rollout_one_kernel`, off unless "one_kernel") for a call on arrays, off inside
-    a transformation; True also inside your own jit. Measured for forward rollouts; a batch
-    gains nothing from it (results/bench).
+    a transformation; True also inside your own jit. Measured for forward rollouts: a batch
+    gains nothing from it (results/bench), and a gradient through it, the same numbers,
+    compiles for minutes.
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     if one_kernel is None:

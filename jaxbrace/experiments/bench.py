@@ -843,9 +843,10 @@ def _one_kernel_text(s, bounds=False) -> str:
             f"{r['min']:.2f}-{r['max']:.2f}x), and {e['compile_s']:.2f} s to compile: the per-kernel program's "
             "time is its launches. XLA emits that function with its older IR emitter, which rounds "
             f"differently: the records move by up to {e['records_max_rel_diff']:.1e} of their largest "
-            f"magnitude and the position MPE by {e['position_mpe_max_rel_diff']:.1e} relative, which the "
-            "ill-conditioned results (the reproduction's high-K3 cells, the open-loop hold) would amplify "
-            "past issue 11's 1e-9, so `results/` and the command line keep the per-kernel program. ")
+            f"magnitude and the position MPE by {e['position_mpe_max_rel_diff']:.1e} relative. The command "
+            "line and `results/` keep the per-kernel program: its compile is the shorter, and `results/` "
+            "stays bit for bit (CHANGELOG, 2026-12-21: what `jaxbrace reproduce` and `hold` give with "
+            "the one-kernel rollout). ")
 
 
 def _own_forward_clause(g) -> str:
