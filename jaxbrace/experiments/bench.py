@@ -922,8 +922,8 @@ def _readme(res):
         "",
         "What bounds the misses: the single step is "
         f"{s['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (this run's step "
-        f"time / its op count{_preset_text(s, bounds=True)}{_one_kernel_text(s, bounds=True)}), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
-        "dgemm rate: the cost of launching each small operation, not arithmetic. MuJoCo C runs "
+        f"time / its op count{_preset_text(s, bounds=True)}), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
+        f"dgemm rate: the cost of launching each small operation, not arithmetic{_one_kernel_text(s, bounds=True)}. MuJoCo C runs "
         "its whole step as one compiled C function. XLA runs the step's operations on its "
         "dataflow executor, concurrently, because some of its buffers exceed the 512 bytes under "
         "which it would run them one after the other at a lower cost per operation (the 18 x 18 "
