@@ -17,20 +17,29 @@ calls inside fn must be made inlineable again (`inlined(fn)`): a call left out-o
 inside the small call is emitted as a parallel loop that the small call's single function
 cannot run (XLA then fails to compile: `__xla_cpu_runtime_ParallelForkJoin` not found).
 
-Measured on 2 cores (2026-12-21, jaxlib 0.10.2, the paper's NPIC rollout, 4,000 steps, the
-rollout's FAST_COMPILE preset): 11.5-12.4 us per step against 36-59 us for the per-kernel
-program in the same minutes, compile 10.9-11.8 s against 6.3-7.5 s. The older emitter
-rounds differently from the fusion emitters: the records move by up to ~1e-15 relative
-(positions, forces) and 1.6e-13 (the RLS estimate), so `results/` keeps the per-kernel
-program and this is chosen by `$JAXBRACE_ROLLOUT_PRESET=one_kernel` (`jb.simulate`).
+Measured on 2 cores (2026-12-21, jaxlib 0.10.2, the paper's NPIC rollout, the rollout's
+FAST_COMPILE preset): in one process, 4,000 steps, 12.3-13.3 us per step against 27.8-33.8
+us for the per-kernel program; in `jaxbrace bench` (10,000 steps, a loaded host) 22.3 us
+against 40.2 us, 1.41x MuJoCo C's open-loop step against 3.23x, compile 11.4 s against
+8.0 s. The older emitter rounds differently from the
+fusion emitters: the records move by up to 1.6e-13 of their largest magnitude (the RLS
+estimate; the pose ~1e-15). `jaxbrace reproduce` run with it moved 187 of its 1,786
+numbers, all by < 1e-10 relative but one round-off residual (~5e-14 absolute), and `hold`
+none. The command line keeps the per-kernel program (the shorter compile; `results/` bit
+for bit); `$JAXBRACE_ROLLOUT_PRESET=one_kernel` or `jb.simulate(..., one_kernel=True)`
+chooses this one, for a call on arrays. Batches were measured only with XLA's own hoisting
+of every loop of a process (its threshold raised in XLA_FLAGS; one bench run, a loaded
+host): `jb.vmap_minor` 1.00-1.03x the time for 100 and 1,000 patients x 4,000 steps and
+0.76x for 10,000 x 300, `jax.vmap` 1.37-1.48x and 0.84x: no clear gain. A gradient through
+it gives the same numbers and compiles for minutes (a 200-step loss: over two).
 """
 
 import jax
 from jax.experimental.xla_metadata import set_xla_metadata
 
 # the attribute names of XLA CPU's call thunk path, as jaxlib 0.10 reads them
-_OUT_OF_LINE = dict(inlineable="false", xla_cpu_small_call="true")
-_INLINE_AGAIN = dict(inlineable="true")
+_OUT_OF_LINE = {"inlineable": "false", "xla_cpu_small_call": "true"}
+_INLINE_AGAIN = {"inlineable": "true"}
 
 
 def one_kernel_call(fn, *args):

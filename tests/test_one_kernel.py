@@ -73,3 +73,33 @@ def test_one_kernel_is_chosen_by_the_environment(monkeypatch):
     monkeypatch.setenv(ROLLOUT_PRESET_ENV, "one-kernel")
     with pytest.raises(ValueError, match=ROLLOUT_PRESET_ENV):
         jb.rollout_one_kernel()
+
+
+_CACHED_ONE_KERNEL = """
+import hashlib, sys
+import jax, jax.numpy as jnp, numpy as np
+import jaxbrace as jb
+from jaxbrace.experiments.bench import benchmark_case
+jb.use_compile_cache(sys.argv[1])
+_, params, scenario = benchmark_case()
+traj, _ = jb.simulate(params, scenario._replace(n_steps=200), one_kernel=True)
+print(hashlib.sha256(np.concatenate([np.ravel(np.asarray(x, dtype=float)) for x in jax.tree.leaves(traj)]).tobytes()).hexdigest())
+"""
+
+
+@pytest.mark.slow  # two processes compile or load a one-kernel rollout (~25 s on 2 cores)
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+def test_a_one_kernel_rollout_loaded_from_the_compile_cache_computes_the_same_records(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != jb._devices.COMPILE_CACHE_ENV}
+    hashes, entries = [], []
+    for _ in range(2):  # the first compiles and writes, the second loads
+        hashes.append(subprocess.run([sys.executable, "-c", _CACHED_ONE_KERNEL, str(tmp_path)], check=True,
+                                     env=env, capture_output=True, text=True).stdout.split()[-1])
+        entries.append(sorted(os.listdir(tmp_path)))
+    assert entries[0], "the first process wrote no compiled program"
+    assert entries[1] == entries[0]  # nothing compiled again
+    assert hashes[0] == hashes[1]
