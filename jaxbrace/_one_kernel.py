@@ -27,11 +27,15 @@ estimate; the pose ~1e-15). `jaxbrace reproduce` run with it moved 187 of its 1,
 numbers, all by < 1e-10 relative but one round-off residual (~5e-14 absolute), and `hold`
 none. The command line keeps the per-kernel program (the shorter compile; `results/` bit
 for bit); `$JAXBRACE_ROLLOUT_PRESET=one_kernel` or `jb.simulate(..., one_kernel=True)`
-chooses this one, for a call on arrays. Batches were measured only with XLA's own hoisting
-of every loop of a process (its threshold raised in XLA_FLAGS; one bench run, a loaded
-host): `jb.vmap_minor` 1.00-1.03x the time for 100 and 1,000 patients x 4,000 steps and
-0.76x for 10,000 x 300, `jax.vmap` 1.37-1.48x and 0.84x: no clear gain. A gradient through
-it gives the same numbers and compiles for minutes (a 200-step loss: over two).
+chooses this one, for a call on arrays. Batches: this call inside `jb.vmap_minor` (100
+patients x 2,000 steps, one device, 3 alternating runs) took 0.94-0.97x the time for twice
+the compile (26.6 s against 13.6 s); with XLA's own hoisting of every loop of a process (its
+threshold raised in XLA_FLAGS; one bench run, a loaded host) `jb.vmap_minor` took 1.00-1.03x
+the time for 100 and 1,000 patients x 4,000 steps and 0.76x for 10,000 x 300, `jax.vmap`
+1.37-1.48x and 0.84x. No clear gain, so batches keep the per-kernel program. A gradient
+through it gives the same numbers and compiles for minutes (the NPIC loss wrt K1, 200 steps,
+not checkpointed: first call 154 s against 35 s; under the XLA_FLAGS hoisting the bench's
+no-checkpoint gradient compiled in 223 s against 31).
 """
 
 import jax
