@@ -116,7 +116,8 @@ def use_fast_compile(on: bool | None = None) -> bool:
 # $JAXBRACE_ROLLOUT_PRESET="default" turns it off; "one_kernel" keeps it and compiles the
 # rollout's loop as one function (`jaxbrace/_one_kernel.py`: a single rollout 1.8-2.5x faster,
 # its compile ~1.4x as long, other round-off, so not the default: results/ stay bit for bit).
-# `jb.simulate` reads it when jaxbrace is imported.
+# `jb.simulate` reads the preset's compiler options when jaxbrace is imported, and whether
+# to compile one kernel at each call on arrays (`rollout_one_kernel`).
 ROLLOUT_PRESET_ENV = "JAXBRACE_ROLLOUT_PRESET"
 _ROLLOUT_PRESETS = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT",
                     "one_kernel": "CPU_OPT_PRESET_FAST_COMPILE"}
@@ -131,7 +132,7 @@ def _rollout_preset() -> str:
     return name
 
 
-def rollout_compiler_options(one_kernel: bool | None = None) -> dict:
+def rollout_compiler_options(one_kernel: bool = False) -> dict:
     """XLA compiler options of the one-rollout program (`jax.jit(..., compiler_options=)`):
     the FAST_COMPILE preset (see the comment above), or $JAXBRACE_ROLLOUT_PRESET's; {} with
     a jaxlib it was not measured on. To compile your own jit of a rollout the same way:

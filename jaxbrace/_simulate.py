@@ -413,9 +413,11 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     if one_kernel is None:
         one_kernel = not traced and rollout_one_kernel()
-    if traced:
-        traj = _trajectory(params, scenario, one_kernel=True) if one_kernel else simulate_trajectory(params, scenario)
-    else:
+    if not traced:  # a program of its own, with the rollout's compiler options
         traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
+    elif one_kernel:  # traced into the caller's program
+        traj = _trajectory(params, scenario, one_kernel=True)
+    else:
+        traj = simulate_trajectory(params, scenario)
     metrics = _rollout_metrics if traced else _rollout_metrics_alone
     return traj, metrics(traj, params.controller, params.reference.displacement)
