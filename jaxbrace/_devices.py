@@ -114,8 +114,8 @@ def use_fast_compile(on: bool | None = None) -> bool:
 # inside another jit (a gradient, a batch) the outer program's options apply, as always in
 # JAX (which takes compiler options from the outermost jit only).
 # $JAXBRACE_ROLLOUT_PRESET="default" turns it off; "one_kernel" keeps it and compiles the
-# rollout's loop as one function (`jaxbrace/_one_kernel.py`: a single rollout 1.8-2.5x faster,
-# its compile ~1.4x as long, other round-off, so not the default: results/ stay bit for bit).
+# rollout's loop as one function (`jaxbrace/_one_kernel.py`: a single rollout 1.5-2.5x faster,
+# its compile 1.4-1.8x as long, other round-off, so not the default: results/ stay bit for bit).
 # `jb.simulate` reads the preset's compiler options when jaxbrace is imported, and whether
 # to compile one kernel at each call on arrays (`rollout_one_kernel`).
 ROLLOUT_PRESET_ENV = "JAXBRACE_ROLLOUT_PRESET"

@@ -19,11 +19,11 @@ cannot run (XLA then fails to compile: `__xla_cpu_runtime_ParallelForkJoin` not 
 
 Measured on 2 cores (2026-12-21, jaxlib 0.10.2, the paper's NPIC rollout, the rollout's
 FAST_COMPILE preset): in one process, 4,000 steps, 12.3-13.3 us per step against 27.8-33.8
-us for the per-kernel program; in `jaxbrace bench` (10,000 steps, a loaded host) 22.3 us
-against 40.2 us, 1.41x MuJoCo C's open-loop step against 3.23x, compile 11.4 s against
-8.0 s. The older emitter rounds differently from the
-fusion emitters: the records move by up to 1.6e-13 of their largest magnitude (the RLS
-estimate; the pose ~1e-15). `jaxbrace reproduce` run with it moved 187 of its 1,786
+us for the per-kernel program; in two `jaxbrace bench` runs (10,000 steps, a loaded
+host) 20.2-22.3 us against 30.9-40.2 us, 1.22-1.41x MuJoCo C's open-loop step against
+2.69-3.23x, compile 11.4-13.2 s against 7.4-8.0 s. The older emitter rounds differently
+from the fusion emitters: the records move by up to 1.6e-13 of their largest magnitude
+(the RLS estimate; the pose ~1e-15). `jaxbrace reproduce` run with it moved 187 of its 1,786
 numbers, all by < 1e-10 relative but one round-off residual (~5e-14 absolute), and `hold`
 none. The command line keeps the per-kernel program (the shorter compile; `results/` bit
 for bit); `$JAXBRACE_ROLLOUT_PRESET=one_kernel` or `jb.simulate(..., one_kernel=True)`

@@ -403,7 +403,7 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     options (`jb.rollout_compiler_options`) and its metrics as a second program.
 
     one_kernel: compile the rollout's loop as one XLA CPU function instead of a kernel per
-    operation (a single rollout 1.8-2.5x faster, its compile ~1.4x as long, the records other by
+    operation (a single rollout 1.5-2.5x faster, its compile 1.4-1.8x as long, the records other by
     round-off: `jaxbrace._one_kernel`, results/bench). None: as $JAXBRACE_ROLLOUT_PRESET
     says (`jb.rollout_one_kernel`, off unless "one_kernel") for a call on arrays, off inside
     a transformation; True also inside your own jit. Measured for single forward rollouts
