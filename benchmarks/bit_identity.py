@@ -5,6 +5,8 @@
 
 Prints the first 12 hex digits of the sha256 of, on the bench's NPIC case (1000 steps):
   roll   every record of one rollout inside a jit (XLA's default pipeline);
+  alone  the same of `jb.simulate` called on arrays (the rollout's own program, the command
+         line's: one kernel per step unless $JAXBRACE_ROLLOUT_PRESET says otherwise);
   grad   the checkpointed reverse-mode gradient of the tuning loss wrt K1-K3 (`Scenario.remat`);
   vmap   the position MPE of 8 patients through `jax.vmap`;
   minor  the same through `jb.vmap_minor`;
@@ -49,6 +51,8 @@ def main():
     traj = rollout.compile()(params)
     t2 = time.perf_counter()
     roll = fingerprint(jnp.concatenate([jnp.ravel(x).astype(jnp.float64) for x in jax.tree.leaves(traj)]))
+    alone = fingerprint(jnp.concatenate([jnp.ravel(x).astype(jnp.float64)
+                                         for x in jax.tree.leaves(jb.simulate(params, scenario)[0])]))
     t3 = time.perf_counter()
     gradient = jax.jit(jax.grad(lambda g: gain_loss(params, g, checkpointed))).lower(gains)
     t4 = time.perf_counter()
@@ -61,7 +65,7 @@ def main():
     minor = fingerprint(jax.jit(jb.vmap_minor(position_mpe))(torsos))
     vgrad = fingerprint(jax.jit(jax.vmap(jax.grad(lambda g, t: gain_loss(params, g, checkpointed, t)),
                                          in_axes=(None, 0)))(gains, torsos))
-    print(f"roll {roll} grad {grad} vmap {vmap} minor {minor} vgrad {vgrad} | lower roll {t1 - t0:.2f} "
+    print(f"roll {roll} alone {alone} grad {grad} vmap {vmap} minor {minor} vgrad {vgrad} | lower roll {t1 - t0:.2f} "
           f"grad {t4 - t3:.2f} s, compile + run roll {t2 - t1:.2f} grad {t5 - t4:.2f} s")
 
 

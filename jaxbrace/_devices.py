@@ -113,11 +113,14 @@ def use_fast_compile(on: bool | None = None) -> bool:
 # So only the rollout's own program, `jb.simulate` called on arrays, compiles with it;
 # inside another jit (a gradient, a batch) the outer program's options apply, as always in
 # JAX (which takes compiler options from the outermost jit only).
-# $JAXBRACE_ROLLOUT_PRESET="default" turns it off; "one_kernel" keeps it and compiles each
-# step of the rollout's loop as one function (`jaxbrace/_one_kernel.py`: a single rollout ~1.8x faster,
-# its compile the same, other round-off, so not the default: results/ stay bit for bit).
-# `jb.simulate` reads the preset's compiler options when jaxbrace is imported, and whether
-# to compile one kernel at each call on arrays (`rollout_one_kernel`).
+# $JAXBRACE_ROLLOUT_PRESET chooses the program of `jb.simulate` called on arrays:
+# "one_kernel" (the default) keeps the preset and compiles each step of the rollout's loop as
+# one function (`jaxbrace/_one_kernel.py`: a single rollout ~1.5-1.8x faster, its compile the
+# same, other round-off, ~1e-15 relative on the pose); "fast_compile" a kernel per operation
+# with the preset (the program of results/ before 2026-12-21, its values bit for bit);
+# "default" a kernel per operation with XLA's default pipeline. `jb.simulate` reads the
+# preset's compiler options when jaxbrace is imported, and whether to compile one kernel at
+# each call on arrays (`rollout_one_kernel`).
 ROLLOUT_PRESET_ENV = "JAXBRACE_ROLLOUT_PRESET"
 _ROLLOUT_PRESETS = {"fast_compile": "CPU_OPT_PRESET_FAST_COMPILE", "default": "CPU_OPT_PRESET_DEFAULT",
                     "one_kernel": "CPU_OPT_PRESET_FAST_COMPILE"}
@@ -132,23 +135,30 @@ _NO_YNN_FUSIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 def _rollout_preset() -> str:
-    """$JAXBRACE_ROLLOUT_PRESET, checked (default "fast_compile")."""
-    name = os.environ.get(ROLLOUT_PRESET_ENV, "fast_compile").strip().lower()
+    """$JAXBRACE_ROLLOUT_PRESET, checked (default "one_kernel")."""
+    name = os.environ.get(ROLLOUT_PRESET_ENV, "one_kernel").strip().lower()
     if name not in _ROLLOUT_PRESETS:
         raise ValueError(f"${ROLLOUT_PRESET_ENV}: must be one of {sorted(_ROLLOUT_PRESETS)}, got {name!r}")
     return name
 
 
-def rollout_compiler_options(one_kernel: bool = False) -> dict:
+def rollout_compiler_options(one_kernel: bool | None = None) -> dict:
     """XLA compiler options of the one-rollout program (`jax.jit(..., compiler_options=)`):
     the FAST_COMPILE preset (see the comment above), or $JAXBRACE_ROLLOUT_PRESET's; {} with
-    a jaxlib it was not measured on. To compile your own jit of a rollout the same way:
-    `jax.jit(f, compiler_options=jb.rollout_compiler_options())`. one_kernel True: the
-    options of a one-kernel rollout (the FAST_COMPILE preset whatever the variable says:
-    with XLA's default pipeline the whole loop as one kernel ran 2x as long; and no YNNPACK fusions,
-    which the one function cannot hold: pass them to your own jit of a batch of
-    `jb.simulate(..., one_kernel=True)`, which otherwise fails to compile)."""
-    name = "one_kernel" if one_kernel else _rollout_preset()
+    a jaxlib it was not measured on.
+
+    one_kernel: None, the program the variable chooses (`rollout_one_kernel`); True, a
+    one-kernel rollout's options (the FAST_COMPILE preset whatever the variable says: with
+    XLA's default pipeline the whole loop as one kernel ran 2x as long; and no YNNPACK
+    fusions, which the one function cannot hold); False, a per-kernel rollout's (the
+    variable's preset, FAST_COMPILE when it says "one_kernel"). To compile your own jit of a
+    rollout as `jb.simulate` does: `jax.jit(lambda p: jb.simulate(p, scenario,
+    one_kernel=jb.rollout_one_kernel()), compiler_options=jb.rollout_compiler_options())`;
+    a `jax.vmap` of `jb.simulate(..., one_kernel=True)` fails to compile without them."""
+    if one_kernel is None:
+        one_kernel = rollout_one_kernel()
+    preset = _rollout_preset()
+    name = "one_kernel" if one_kernel else ("fast_compile" if preset == "one_kernel" else preset)
     if _jaxlib_version() not in _OPT_PRESET_JAXLIB or name == "default":
         return {}
     options = {"xla_cpu_opt_preset": _ROLLOUT_PRESETS[name]}
@@ -158,16 +168,18 @@ def rollout_compiler_options(one_kernel: bool = False) -> dict:
 
 
 def rollout_one_kernel() -> bool:
-    """Whether `jb.simulate` on arrays compiles its loop as one XLA CPU function:
-    $JAXBRACE_ROLLOUT_PRESET is "one_kernel" and jaxlib is a version it was measured on
-    (otherwise a warning, and the per-kernel program)."""
+    """Whether `jb.simulate` on arrays compiles each step of its loop as one XLA CPU
+    function: $JAXBRACE_ROLLOUT_PRESET is "one_kernel" (its default) and jaxlib is a version
+    it was measured on (with another: the per-kernel program, and a warning if the variable
+    asked for it)."""
     if _rollout_preset() != "one_kernel":
         return False
     if _jaxlib_version() not in _OPT_PRESET_JAXLIB:
-        import jaxlib
+        if ROLLOUT_PRESET_ENV in os.environ:
+            import jaxlib
 
-        warnings.warn(f"${ROLLOUT_PRESET_ENV}=one_kernel: not measured with jaxlib {jaxlib.__version__}; "
-                      "the rollout compiles a kernel per operation", stacklevel=2)
+            warnings.warn(f"${ROLLOUT_PRESET_ENV}=one_kernel: not measured with jaxlib {jaxlib.__version__}; "
+                          "the rollout compiles a kernel per operation", stacklevel=2)
         return False
     return True
 

@@ -33,15 +33,23 @@ the same straight-line step. The checkpointed gradient (`Scenario.remat`, the NP
 the 9 gains, 2,000 steps): 0.63x the per-kernel gradient's time (2.47x the per-kernel forward
 loss against 3.91x), compile 16.8 s against 21.5 s, the gradient within 5.6e-14 of its
 largest entry. The older emitter rounds differently from the fusion emitters (~1e-15
-relative on the pose), so the command line and `results/` keep the per-kernel program;
-`$JAXBRACE_ROLLOUT_PRESET=one_kernel` or `jb.simulate(..., one_kernel=True)` chooses this one.
-Batches (one process, 5 alternating runs each): through `jax.vmap` it compiles only with the
-options above; inside `jb.vmap_minor` (100 patients x 1,000 steps, one device) it ran 0.87x
-the time for the same compile, the values equal to the per-kernel batch's; the checkpointed
-gradient of 16 vmapped patients x 300 steps 0.88x the time, compile 23.2 s against 25.8 s,
-within 3.9e-15 (with the whole scan marked, that gradient did not compile: "Failed to
-materialize symbols"). Batches keep the per-kernel program unless asked: these gains were
-measured once each, on a shared host.
+relative on the pose; every number of results/ moved by less than 2e-10 relative when they
+were regenerated with it). Since 2026-12-21 it is the program of `jb.simulate` called on
+arrays, the command line's included (`jb.rollout_one_kernel`;
+$JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the per-kernel program).
+Batches keep the per-kernel program unless asked. Through `jax.vmap` it compiles only with
+the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
+time, compile 23.2 s against 25.8 s, within 3.9e-15 (with the whole scan marked, that
+gradient did not compile: "Failed to materialize symbols"). `jb.vmap_minor` cannot keep the
+marked call: its interpreter inlines every nested jit (`jaxbrace._minor_batch`), so the
+step's operations are emitted one kernel each as before (a batch of 100 patients x 1,000
+steps: the same values, and the same time within the host's noise, 5 alternating runs).
+These gains were measured once each, on a shared host.
+
+The closed loop around a plant outside JAX (`_closed_loop`) compiles its period program the
+same way, and the MuJoCo twin's torso callback (`twin.TorsoCallback`, four calls per RK4 step)
+its wrench: both are called once per step or stage from Python, where each kernel launch of
+a program with a few hundred small operations counts.
 """
 
 import jax

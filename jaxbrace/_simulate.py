@@ -403,10 +403,10 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     one_kernel: compile each step of the rollout's loop as one XLA CPU function instead of
     a kernel per operation (a single rollout ~1.5-1.8x faster for about the same compile time, the
     records other by round-off: `jaxbrace._one_kernel`, results/bench). None: as
-    $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`, off unless "one_kernel") for a
-    call on arrays, off inside a transformation; True also inside your own jit: a
-    checkpointed gradient of one rollout through it (`Scenario.remat`) ran in 0.63x the
-    time; a `jax.vmap` of it compiles only with
+    $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`: on unless the variable says
+    "fast_compile" or "default") for a call on arrays, off inside a transformation; True also
+    inside your own jit: a checkpointed gradient of one rollout through it (`Scenario.remat`)
+    ran in 0.63x the time; a `jax.vmap` of it compiles only with
     `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit.
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))

@@ -73,6 +73,34 @@ def test_scan_body_op_count_reads_both_loops_of_a_checkpointed_gradient():
     assert backward["total"] > forward_pass["total"] >= forward["total"]
 
 
+def test_scan_body_op_count_counts_a_one_kernel_step_as_one_call():
+    """A one-kernel step (`_one_kernel.one_kernel_call` inside the scan, the loop of blocks
+    around it) counts as the call and the few operations around it, not as the loops that
+    the marked function holds, and the step loop is found though the block loop is longer."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxbrace._one_kernel import one_kernel_call
+    from jaxbrace.experiments.bench import scan_body_op_count
+
+    a = jnp.asarray(np.random.default_rng(0).normal(size=(4, 4)))
+
+    def loss(x):
+        def step(c, _):
+            inner = lambda v: jax.lax.fori_loop(0, 5, lambda i, w: jnp.tanh(a @ w) * x, v)  # noqa: E731
+            return one_kernel_call(inner, c), None
+
+        def block(c, _):
+            c = jnp.cos(jnp.sin(c) * x) + jnp.exp(-c)  # the block loop's own operations
+            return jax.lax.scan(step, c, None, length=10)[0], None
+        return jnp.sum(jax.lax.scan(block, jnp.ones(4), None, length=5)[0])
+
+    hlo = jax.jit(loss).lower(1.0).compile().as_text()
+    assert 'xla_cpu_small_call="true"' in hlo
+    counts = scan_body_op_count(hlo)
+    assert counts.get("call") == 1.0 and counts["total"] < 5, counts
+
+
 _TOY_HLO = """HloModule toy
 
 %branch_small (x: f64[3]) -> f64[3] {

@@ -110,6 +110,8 @@ def test_a_batched_checkpointed_gradient_compiles_with_the_one_kernel_options():
 
 
 def test_one_kernel_is_chosen_by_the_environment(monkeypatch):
+    monkeypatch.delenv(ROLLOUT_PRESET_ENV, raising=False)  # the default
+    assert jb.rollout_one_kernel() == MEASURED
     monkeypatch.setenv(ROLLOUT_PRESET_ENV, "one_kernel")
     assert jb.rollout_one_kernel() == MEASURED
     assert jb.rollout_compiler_options() == jb.rollout_compiler_options(one_kernel=True)

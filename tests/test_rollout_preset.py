@@ -53,9 +53,11 @@ def test_the_preset_is_chosen_by_the_environment(monkeypatch):
     monkeypatch.setenv(ROLLOUT_PRESET_ENV, "fastest")
     with pytest.raises(ValueError, match=ROLLOUT_PRESET_ENV):
         jb.rollout_compiler_options()
-    monkeypatch.delenv(ROLLOUT_PRESET_ENV)
-    options = jb.rollout_compiler_options()
-    assert options in ({}, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"})
+    monkeypatch.setenv(ROLLOUT_PRESET_ENV, "fast_compile")
+    assert jb.rollout_compiler_options() in ({}, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"})
+    monkeypatch.delenv(ROLLOUT_PRESET_ENV)  # the default: the one-kernel rollout, its per-kernel program the preset's
+    assert jb.rollout_compiler_options() == jb.rollout_compiler_options(one_kernel=jb.rollout_one_kernel())
+    assert jb.rollout_compiler_options(one_kernel=False) in ({}, {"xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE"})
 
 
 def test_simulate_on_arrays_is_two_programs():

@@ -133,7 +133,7 @@ from jaxbrace.experiments.bench import benchmark_case
 _, params, sc = benchmark_case()
 sc = sc._replace(n_steps=int(sys.argv[2]))
 t = time.perf_counter()
-jax.jit(lambda p: jb.simulate(p, sc)[1].position_mpe,
+jax.jit(lambda p: jb.simulate(p, sc, one_kernel=jb.rollout_one_kernel())[1].position_mpe,
         compiler_options=jb.rollout_compiler_options()).lower(params).compile()
 print(time.perf_counter() - t)
 """
@@ -175,7 +175,7 @@ def _emitters(make_jitted, arg, compiled, compile_s, n_per_call, pairs, fast_com
 
 
 def _opt_preset(make_jitted, arg, compiled, compile_s, n_per_call, pairs):
-    """The rollout compiled with XLA's default CPU preset instead of its own
+    """The per-kernel rollout compiled with XLA's default CPU preset instead of its own
     (`jb.rollout_compiler_options`), both run alternately: {"preset", "preset_compile_s",
     "default_compile_s", "ops_per_step_default", "run_time_over_default": per-pair ratio
     summary}; {} when the rollout has no preset of its own."""
@@ -183,7 +183,7 @@ def _opt_preset(make_jitted, arg, compiled, compile_s, n_per_call, pairs):
 
     import jaxbrace as jb
 
-    preset = jb.rollout_compiler_options().get("xla_cpu_opt_preset")
+    preset = jb.rollout_compiler_options(one_kernel=False).get("xla_cpu_opt_preset")
     if preset is None:
         return {}
     other, other_s = _compile(make_jitted(), arg, options={"xla_cpu_opt_preset": "CPU_OPT_PRESET_DEFAULT"})
@@ -195,33 +195,43 @@ def _opt_preset(make_jitted, arg, compiled, compile_s, n_per_call, pairs):
                 run_time_over_default=ratio)
 
 
-def _one_kernel(params, scenario, mujoco_loop, n_mujoco, pairs):
-    """The rollout with each step of its scan compiled as one XLA CPU function (`jb.simulate(...,
-    one_kernel=True)`, opt-in: $JAXBRACE_ROLLOUT_PRESET=one_kernel), run alternately with
-    MuJoCo's loop: {"compile_s", "us_per_step", "paired_with_mujoco_euler", "records_max_rel_diff"
-    (the largest difference of a float record from the per-kernel program's, relative to
-    that record's largest magnitude), "position_mpe_max_rel_diff"}; {} on a jaxlib it was not
-    measured on."""
+_PRESET_OF = {"one-kernel": "one_kernel", "per-kernel": "fast_compile"}  # $JAXBRACE_ROLLOUT_PRESET
+
+
+def program_name(one_kernel: bool) -> str:
+    """"one-kernel" or "per-kernel": a rollout program's name in bench.json and the README."""
+    return "one-kernel" if one_kernel else "per-kernel"
+
+
+def _other_program(params, scenario, one_kernel, mujoco_loop, n_mujoco, pairs):
+    """The rollout compiled as the program that `jb.simulate` on arrays does not use (one_kernel
+    True: each step of its scan as one XLA CPU function, `jaxbrace/_one_kernel.py`; False: a
+    kernel per operation), run alternately with MuJoCo's loop: {"program", "compile_s",
+    "us_per_step", "scan_body_ops", "paired_with_mujoco_euler", "records_max_rel_diff" (the
+    largest difference of a float record from the default program's, relative to that
+    record's largest magnitude), "position_mpe_max_rel_diff"}; {} on a jaxlib the one-kernel
+    rollout was not measured on; and the compiled program (None)."""
     import jax
 
     import jaxbrace as jb
 
-    options = jb.rollout_compiler_options(one_kernel=True)
-    if not options:
-        return {}
-    compiled, compile_s = _compile(jax.jit(lambda p: jb.simulate(p, scenario, one_kernel=True),
-                                           compiler_options=options), params)
+    if not jb.rollout_compiler_options(one_kernel=True):
+        return {}, None
+    compiled, compile_s = _compile(jax.jit(lambda p: jb.simulate(p, scenario, one_kernel=one_kernel),
+                                           compiler_options=jb.rollout_compiler_options(one_kernel=one_kernel)),
+                                   params)
     got = jax.block_until_ready(compiled(params))
-    want = jb.simulate(params, scenario, one_kernel=False)  # the per-kernel program, as results/ runs it
+    want = jb.simulate(params, scenario)  # the default program, as results/ runs it
     n = scenario.n_steps
     ours, theirs, ratio = _paired(lambda: jax.block_until_ready(compiled(params)), n, mujoco_loop, n_mujoco, pairs)
     rel = max(_max_rel_diff(a, b) for a, b in zip(jax.tree.leaves(got[0]), jax.tree.leaves(want[0]))
               if np.asarray(b).dtype.kind == "f")
     mpe_a, mpe_b = np.asarray(got[1].position_mpe), np.asarray(want[1].position_mpe)
-    return dict(compile_s=compile_s, us_per_step=float(np.median(ours)),
+    return dict(program=program_name(one_kernel), compile_s=compile_s, us_per_step=float(np.median(ours)),
+                scan_body_ops=scan_body_op_count(compiled.as_text()),
                 paired_with_mujoco_euler=dict(us_per_step=ours, mujoco_us_per_step=theirs, ratio=ratio),
                 records_max_rel_diff=rel,
-                position_mpe_max_rel_diff=float(np.max(np.abs(mpe_a - mpe_b) / np.abs(mpe_b))))
+                position_mpe_max_rel_diff=float(np.max(np.abs(mpe_a - mpe_b) / np.abs(mpe_b)))), compiled
 
 
 ONE_KERNEL_GRADIENT = "reverse, checkpointed, one-kernel rollout (opt-in)"
@@ -314,7 +324,9 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     in it counts with its body's ops times its known trip count, a conditional with its
     largest branch's (an upper bound: it runs one). The rollout runs its steps
     in blocks (an outer loop over blocks of periods, which draws the sensor noise of a
-    block at once): the outer body's own ops count divided by the block length.
+    block at once): the outer body's own ops count divided by the block length. A one-kernel
+    step (`jaxbrace/_one_kernel.py`) is the loop whose body calls the marked function; that call
+    counts as one operation, whatever loops its function holds.
     """
     comps, _ = hlo_index(hlo_text)
 
@@ -351,9 +363,18 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
 
     whiles = [(name, re.search(r"body=%?([\w.\-]+)", l).group(1), l)
               for name, ls in comps.items() for l in ls if " while(" in l]
+    # the loops inside a one-kernel step are not the scan's (a small loop that XLA hoisted
+    # into a call of its own is, when it is the only one)
+    inside = _inside_one_kernel_calls(comps)
+    whiles = [w for w in whiles if w[0] not in inside] or whiles
     if not whiles:
         return {"total": 0}
-    _, body, _ = sorted(whiles, key=lambda w: -len(comps.get(w[1], [])))[min(rank, len(whiles) - 1)]
+    # a one-kernel rollout's step is the loop whose body calls the step's function (the block
+    # loop around it has more lines); otherwise the longest body
+    marked = [w for w in whiles if any(" call(" in line and 'xla_cpu_small_call="true"' in line
+                                       for line in comps.get(w[1], []))]
+    whiles_by_length = sorted(marked or whiles, key=lambda w: -len(comps.get(w[1], [])))
+    _, body, _ = whiles_by_length[min(rank, len(whiles_by_length) - 1)]
     counts = {k: float(v) for k, v in ops(body).items()}
     for outer, inner, line in whiles:  # the block loop around the step loop
         if inner == body:
@@ -362,6 +383,23 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
                 counts[k] = counts.get(k, 0.0) + v / n
     counts = {k: round(v, 2) for k, v in counts.items()}
     return {"total": round(sum(counts.values()), 1), **dict(sorted(counts.items(), key=lambda x: -x[1]))}
+
+
+def _inside_one_kernel_calls(comps) -> set:
+    """Names of the computations that a call marked `xla_cpu_small_call` runs, with those
+    they call in turn: one XLA CPU function each (`jaxbrace/_one_kernel.py`), so the marked
+    call counts as one operation of the loop around it."""
+    todo = [re.search(r"to_apply=%?([\w.\-]+)", line).group(1)
+            for lines in comps.values() for line in lines
+            if " call(" in line and 'xla_cpu_small_call="true"' in line and "to_apply=" in line]
+    seen = set()
+    while todo:
+        name = todo.pop()
+        if name in seen or name not in comps:
+            continue
+        seen.add(name)
+        todo += [n for line in comps[name] for n in re.findall(r"%([\w.\-]+)", line) if n in comps]
+    return seen
 
 
 def _dgemm_rate_one_core(n=1024):
@@ -476,24 +514,34 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
     # 1. one rollout ------------------------------------------------------------------
     n1 = size["single_steps"]
     sc1 = sc0._replace(n_steps=n1)
-    def make_roll():  # compiled as `jb.simulate` compiles the rollout (its XLA preset)
-        return jax.jit(lambda p: jb.simulate(p, sc1)[1].position_mpe,
-                       compiler_options=jb.rollout_compiler_options())
+    one_kernel = jb.rollout_one_kernel()  # the program of `jb.simulate` on arrays
+
+    def make_program(one_kernel):  # compiled as `jb.simulate` compiles the rollout (its XLA preset)
+        return jax.jit(lambda p: jb.simulate(p, sc1, one_kernel=one_kernel)[1].position_mpe,
+                       compiler_options=jb.rollout_compiler_options(one_kernel=one_kernel))
+
+    def make_roll():  # the program of `jb.simulate` on arrays
+        return make_program(one_kernel)
 
     compiled, compile_s = _compile(make_roll(), params)
     jax.block_until_ready(compiled(params))
     run_s = _median_time(lambda: jax.block_until_ready(compiled(params)))
     single_us = 1e6 * run_s / n1
-    res["single"] = dict(n_steps=n1, us_per_step=single_us, compile_s=compile_s,
-                         scan_body_ops=scan_body_op_count(compiled.as_text()))
+    res["single"] = dict(n_steps=n1, program=program_name(one_kernel), us_per_step=single_us,
+                         compile_s=compile_s, scan_body_ops=scan_body_op_count(compiled.as_text()))
     ours, theirs, ratio = _paired(lambda: jax.block_until_ready(compiled(params)), n1, mujoco_euler, nm,
                                   size["pairs"])
     res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
                                                      ratio=ratio)
     res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
                                           fast_compile)
-    res["single"]["opt_preset"] = _opt_preset(make_roll, params, compiled, compile_s, n1, size["pairs"])
-    res["single"]["one_kernel"] = _one_kernel(params, sc1, mujoco_euler, nm, size["pairs"])
+    res["single"]["other_program"], other = _other_program(params, sc1, not one_kernel, mujoco_euler, nm,
+                                                           size["pairs"])
+    if not one_kernel or other is not None:  # the preset against XLA's default, on the per-kernel program
+        per_kernel, per_kernel_s = ((compiled, compile_s) if not one_kernel else
+                                    (other, res["single"]["other_program"]["compile_s"]))
+        res["single"]["opt_preset"] = _opt_preset(lambda: make_program(False), params, per_kernel, per_kernel_s,
+                                                  n1, size["pairs"])
     cold, warm = _persistent_cache_compile_s(n1)
     res["single"]["persistent_cache_compile_s"] = dict(first_process=cold, second_process=warm)
     log(f"single rollout: {single_us:.2f} us/step, compile {compile_s:.1f} s, "
@@ -719,11 +767,11 @@ def _targets(res):
     # the ratio targets read the medians of per-pair ratios (`_paired`), not ratios of medians
     single_pairs = res["single"]["paired_with_mujoco_euler"]["ratio"]
     add("single step / MuJoCo C open-loop Euler step", single_pairs["median"], 3.0, "<=", "x", single_pairs)
-    one = res["single"].get("one_kernel")
-    if one:  # beside the target: the opt-in program that results/ does not use (other round-off)
-        pairs = one["paired_with_mujoco_euler"]["ratio"]
-        add("single step, one-kernel rollout (opt-in, `JAXBRACE_ROLLOUT_PRESET=one_kernel`) / MuJoCo C "
-            "open-loop Euler step", pairs["median"], 3.0, "<=", "x", pairs)
+    other = res["single"].get("other_program")
+    if other:  # beside the target: the program that `jb.simulate` on arrays does not use
+        pairs = other["paired_with_mujoco_euler"]["ratio"]
+        add(f"single step, {other['program']} rollout (`JAXBRACE_ROLLOUT_PRESET={_PRESET_OF[other['program']]}`)"
+            " / MuJoCo C open-loop Euler step", pairs["median"], 3.0, "<=", "x", pairs)
     add("NumPy loop step / single step", peers["numpy loop"]["us_per_step"] / single, 30.0, ">=", "x")
     nb = peers["numba"].get("us_per_step")
     add("single step / Numba step", None if nb is None else single / nb, 2.0, "<=", "x")
@@ -799,9 +847,9 @@ def _backward_ops_sentence(res) -> str:
     ops = mode.get("longest_loop_body_ops")  # absent in a bench.json of before 2026-12-17
     if ops is None:
         return "several times the forward step's XLA operations"
-    single = res["single"]["scan_body_ops"]["total"]
+    single = _per_kernel_entry(res["single"])["scan_body_ops"]["total"]
     text = (f"{ops['total']:.0f} XLA operations per step ({ops['total'] / single:.1f}x "
-            "the forward step's; the small products' derivatives are contractions there and the "
+            "the per-kernel forward step's; the small products' derivatives are contractions there and the "
             "solves' derivatives reuse their factors, `jaxbrace._linalg.contraction_tangents`)")
     forward = mode.get("second_loop_body_ops")  # absent before 2026-12-18
     if forward is None:
@@ -851,39 +899,57 @@ def _preset_text(s, bounds=False) -> str:
         return ""
     r = e["run_time_over_default"]
     if bounds:
-        return (f"; compiled with XLA's FAST_COMPILE preset, as `jb.simulate` compiles it: XLA's default "
+        return (f"; compiled with XLA's FAST_COMPILE preset, as `jb.simulate` compiles it; XLA's default "
                 f"pipeline fuses more, {e['ops_per_step_default']} operations, and recomputes cheap "
                 f"producers inside each consumer, so it runs {1 / r['median']:.2f}x as long")
     return (f"The rollout is compiled as `jb.simulate` compiles it, with XLA CPU's "
-            f"{e['preset'].replace('CPU_OPT_PRESET_', '')} preset (`jb.rollout_compiler_options`; the same values "
-            f"as XLA's default pipeline, bit for bit, `tests/test_rollout_preset.py`). With the default "
+            f"{e['preset'].replace('CPU_OPT_PRESET_', '')} preset (`jb.rollout_compiler_options`; for the "
+            f"per-kernel program the same values as XLA's default pipeline, bit for bit, "
+            f"`tests/test_rollout_preset.py`). The per-kernel program with the default "
             f"pipeline instead ({e['ops_per_step_default']} XLA operations per step, compile "
             f"{e['default_compile_s']:.2f} s against {e['preset_compile_s']:.2f} s), "
             + _against_default(r, "the preset's"))
 
 
-def _one_kernel_text(s, bounds=False) -> str:
-    """The rollout compiled as one XLA CPU function (README): a sentence for the rollout's
-    section, or (bounds) a clause for the bounds paragraph."""
-    e = s.get("one_kernel")
-    if not e:
+def _per_kernel_entry(s) -> dict:
+    """The per-kernel program's entry of a run's "single" section: the section itself, or its
+    other program (a bench.json of before 2026-12-21 has only the first)."""
+    if s.get("program", "per-kernel") == "per-kernel" or not s.get("other_program"):
+        return s
+    return s["other_program"]
+
+
+def _one_kernel_entry(s) -> dict:
+    """The one-kernel program's entry of a run's "single" section ({} when it has none)."""
+    if s.get("program") == "one-kernel":
+        return s
+    return s.get("other_program") or s.get("one_kernel") or {}
+
+
+def _other_program_text(s, bounds=False) -> str:
+    """The program that `jb.simulate` on arrays does not use, beside the one it does (README):
+    a sentence for the rollout's section, or (bounds) a clause for the bounds paragraph."""
+    e, one = s.get("other_program"), _one_kernel_entry(s)
+    if not e or not one:
         return ""
     if bounds:
-        return (f" (the same operations compiled into one function per step, the opt-in one-kernel rollout "
-                f"below, take {e['us_per_step']:.1f} us per step)")
+        return (f"; compiled into one function per step, the one-kernel program, the same operations take "
+                f"{one['us_per_step']:.1f} us per step")
     r = e["paired_with_mujoco_euler"]["ratio"]
-    return (f"With each step of its scan compiled as one XLA CPU function instead of a kernel per operation "
-            f"(`jb.simulate(..., one_kernel=True)`, `JAXBRACE_ROLLOUT_PRESET=one_kernel`, "
-            f"`jaxbrace/_one_kernel.py`), the same rollout takes {e['us_per_step']:.2f} us per step, "
-            f"{r['median']:.2f}x MuJoCo C's step (median of {r['pairs']} alternating pairs, "
-            f"{r['min']:.2f}-{r['max']:.2f}x), and {e['compile_s']:.2f} s to compile: the per-kernel program's "
-            "time is its launches (the loop around the step stays XLA's: compiling the whole loop as one "
-            "function ran ~10 % faster but compiled 1.6x as long, CHANGELOG 2026-12-21). XLA emits that function with its older IR emitter, which rounds "
-            f"differently: the records move by up to {e['records_max_rel_diff']:.1e} of their largest "
-            f"magnitude and the position MPE by {e['position_mpe_max_rel_diff']:.1e} relative. The command "
-            "line and `results/` keep the per-kernel program, so that `results/` "
-            "stays bit for bit (CHANGELOG, 2026-12-21: what `jaxbrace reproduce` and `hold` give with "
-            "the one-kernel rollout). ")
+    per = _per_kernel_entry(s)
+    return (f"`jb.simulate` on arrays (and so the command line) compiles each step of the rollout's scan as "
+            f"one XLA CPU function instead of a kernel per operation (`jaxbrace/_one_kernel.py`; the loop "
+            f"around the step stays XLA's: compiling the whole loop as one function ran ~10 % faster but "
+            f"compiled 1.6x as long, CHANGELOG 2026-12-21) unless `JAXBRACE_ROLLOUT_PRESET` says otherwise. "
+            f"The {e['program']} program (`JAXBRACE_ROLLOUT_PRESET={_PRESET_OF[e['program']]}`), run the "
+            f"same way, takes {e['us_per_step']:.2f} us per step, {r['median']:.2f}x MuJoCo C's step (median "
+            f"of {r['pairs']} alternating pairs, {r['min']:.2f}-{r['max']:.2f}x), and {e['compile_s']:.2f} s to "
+            f"compile; its scan body executes {per['scan_body_ops']['total']} XLA operations per step, "
+            "each a kernel launch, which set the per-kernel program's time. XLA emits the one function "
+            "with its older IR emitter, which rounds differently: the two programs' records differ by up to "
+            f"{e['records_max_rel_diff']:.1e} of their largest magnitude and their position MPEs by "
+            f"{e['position_mpe_max_rel_diff']:.1e} relative (CHANGELOG, 2026-12-21: what `results/` moved by "
+            "when the one-kernel program became the default). ")
 
 
 def _one_kernel_gradient_text(e, checkpointed) -> str:
@@ -895,14 +961,14 @@ def _one_kernel_gradient_text(e, checkpointed) -> str:
              "gradient, each as a multiple of the forward rollout that it alternated with)"
              if checkpointed.get("multiple_of_forward") else "")
     return (f"The checkpointed gradient through the one-kernel rollout (`jb.simulate(..., one_kernel=True)` "
-            f"inside `jax.grad`, opt-in) takes {e['s']:.3g} s{share}, {e['multiple_of_forward']:.2f}x the "
+            f"inside `jax.grad`, opt-in for gradients) takes {e['s']:.3g} s{share}, {e['multiple_of_forward']:.2f}x the "
             f"forward rollout above and {r['median']:.2f}x the one-kernel forward loss ({r['pairs']} pairs, "
             f"{r['min']:.2f}-{r['max']:.2f}x; that forward compiles in {e['one_kernel_forward_compile_s']:.1f} s): "
             "each step of its forward pass and of its backward pass runs as one XLA CPU function. It compiles in "
             f"{e['compile_s']:.1f} s, and its gradient differs from the per-kernel one by "
             f"{e['gradient_max_rel_diff']:.1e} of its largest entry (the older IR emitter's round-off). "
-            "The command line and batches keep the per-kernel program (`jaxbrace/_one_kernel.py`: what "
-            "batches and batched gradients gave with it).")
+            "Gradients and batches keep the per-kernel program unless asked (`one_kernel=True`; "
+            "`jaxbrace/_one_kernel.py`: what batches and batched gradients gave with it).")
 
 
 def _own_forward_clause(g) -> str:
@@ -973,13 +1039,15 @@ def _readme(res):
         unit = f" {t['unit']}" if t["value"] is not None else ""
         lines.append(f"| {t['target']} | {_fmt(t['value'])}{unit} | {t['sense']} "
                      f"{_fmt(t['limit'])} {t['unit']} | {met} |")
-    per_op = s["us_per_step"] / max(s["scan_body_ops"]["total"], 1)
+    per = _per_kernel_entry(s)
+    per_op = per["us_per_step"] / max(per["scan_body_ops"]["total"], 1)
     lines += [
         "",
-        "What bounds the misses: the single step is "
-        f"{s['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (this run's step "
-        f"time / its op count{_preset_text(s, bounds=True)}), at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
-        f"dgemm rate: the cost of launching each small operation, not arithmetic{_one_kernel_text(s, bounds=True)}. MuJoCo C runs "
+        "What bounds the misses: the per-kernel step is "
+        f"{per['scan_body_ops']['total']} XLA operations at ~{per_op:.2f} us each (its step "
+        f"time / its op count{_preset_text(s, bounds=True)}): the cost of launching each small operation, "
+        f"not arithmetic{_other_program_text(s, bounds=True)}, at {100 * lim['single_fraction_of_core_peak']:.1f} % of one core's "
+        f"dgemm rate (the default program's step). MuJoCo C runs "
         "its whole step as one compiled C function. XLA runs the step's operations on its "
         "dataflow executor, concurrently, because some of its buffers exceed the 512 bytes under "
         "which it would run them one after the other at a lower cost per operation (the 18 x 18 "
@@ -1025,8 +1093,9 @@ def _readme(res):
            if "persistent_cache_compile_s" in s else "")
         + _emitters_sentence(s, "the rollout")
         + _preset_text(s)
-        + _one_kernel_text(s)
-        + f"The compiled scan body executes {s['scan_body_ops']['total']} XLA operations per step ("
+        + _other_program_text(s)
+        + f"The compiled scan body of the {s.get('program', 'per-kernel')} program executes "
+        f"{s['scan_body_ops']['total']} XLA operations per step ("
         + ", ".join(f"{k} {v}" for k, v in s["scan_body_ops"].items() if k != "total") + ").",
         "",
         f"Flops of one period (controller + plant, XLA cost analysis): {lim['flops_per_step']:.3g}; "
@@ -1034,7 +1103,9 @@ def _readme(res):
         f"So the single rollout runs at {100 * lim['single_fraction_of_core_peak']:.2f} % of one core's "
         f"peak and the best batch at {100 * lim['batched_fraction_of_core_peak']:.2f} % of all cores': "
         "a step is a few hundred tiny operations (6 x 6 blocks), so the per-operation dispatch of "
-        "XLA's CPU runtime, not arithmetic, sets the single-rollout time; batching amortises it.",
+        "XLA's CPU runtime, not arithmetic, sets the per-kernel rollout's time; the one-kernel program "
+        "removes the dispatch, and its one function, emitted by XLA's older IR emitter from straight-line "
+        "code over 6 x 6 blocks, runs at the fraction above; batching amortises the dispatch.",
         "",
         "## Batches of patients (all cores)",
         "",
