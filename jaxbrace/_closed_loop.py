@@ -22,6 +22,7 @@ import numpy as np
 
 from ._control import Controller, ControllerState
 from ._faults import Faults
+from ._one_kernel import one_kernel_call
 from ._packing import Packing, packing_of
 from ._safety import DEFAULT_MAX_PRESSURE_KPA, SafetyParams
 from ._sensors import SensorLayout, SensorParams, SensorState, Signals
@@ -118,8 +119,17 @@ def _period_program(fixed_flat, carry_flat, truth: Signals, k, plant_failed, *, 
     truth: the plant's signals after its last step; plant_failed (): the step raised (truth
     is then the one before it and the state counts as non-finite). Returns (carry, (19,)
     [tau_k (N), status after step k - 1], row k - 1 packed). Period 0 has no last step: its
-    row is meaningless and the status stays.
+    row is meaningless and the status stays. Compiled as one XLA CPU function (`_one_kernel`):
+    a period's few hundred small operations cost more to launch one by one than to compute
+    (2026-12-21, 2 cores, MuJoCo plant: 1.3 -> 1.0 ms per closed-loop step).
     """
+    period = partial(_period, layout=layout, fixed_packing=fixed_packing, carry_packing=carry_packing)
+    return one_kernel_call(period, fixed_flat, carry_flat, truth, k, plant_failed)
+
+
+def _period(fixed_flat, carry_flat, truth: Signals, k, plant_failed, *, layout: SensorLayout,
+            fixed_packing: Packing, carry_packing: Packing):
+    """`_period_program`'s computation."""
     fixed, carry = fixed_packing.unpack(fixed_flat), carry_packing.unpack(carry_flat)
     last = carry.row
     mech_new = State(jnp.where(plant_failed, jnp.nan, truth.q), truth.qd)

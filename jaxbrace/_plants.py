@@ -102,11 +102,13 @@ class MujocoPlant:
 
     def __init__(self, brace: Brace, torso: Torso, dt: float, q0=None, torso_mass: bool = True):
         from .twin.mjcf import build_model
+        from .twin.simulate import TorsoCallback
 
         self.brace, self.dt = brace, float(dt)
         self.torso = torso if torso_mass else torso._replace(mass=jnp.zeros_like(torso.mass))
         self.model = build_model(brace, torso if torso_mass else None, timestep=dt, integrator="RK4")
         self.q0 = np.zeros(18) if q0 is None else np.asarray(q0, float)
+        self._torso_callback = TorsoCallback(brace, self.torso)  # built once: it packs its inputs
 
     def _truth(self, state, qd_prev):
         truth = _mujoco_signals(self.brace, self.torso, state.data.qpos[:21], state.data.qvel[:18], qd_prev,
@@ -128,11 +130,9 @@ class MujocoPlant:
     def step(self, state, tau):
         import mujoco
 
-        from .twin.simulate import _TorsoCallback
-
         qd_prev = state.qd
         state.data.ctrl[:] = np.asarray(tau, float)
-        with _TorsoCallback(self.brace, self.torso):
+        with self._torso_callback:
             mujoco.mj_step(self.model, state.data)
         return state, self._truth(state, qd_prev)
 

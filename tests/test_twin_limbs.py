@@ -85,3 +85,23 @@ def test_mjx_stage_step_equals_mujoco_rk4(setup):
     ours = twin.mjx_step(mm, dj, brace, torso0, jnp.asarray(tau))
     assert np.abs(np.asarray(ours.qpos) - d.qpos).max() < 1e-13
     assert np.abs(np.asarray(ours.qvel) - d.qvel).max() < 1e-12
+
+
+def test_the_torso_callback_adds_the_unpacked_wrench_bit_for_bit(setup):
+    """TorsoCallback packs the brace and torso into one buffer and evaluates the wrench as one
+    XLA CPU function: the same generalised force as the plain jitted wrench, bit for bit."""
+    from jaxbrace.twin.simulate import _torso_qfrc
+
+    full, torso, _ = setup
+    brace = twin.massless_limbs(full)
+    m = twin.build_model(brace, timestep=1e-3, integrator="RK4")
+    d = mujoco.MjData(m)
+    callback = twin.TorsoCallback(brace, torso)
+    for seed in range(3):
+        q, qd, _ = _state(np.random.default_rng(seed))
+        twin.set_state(brace, d, q, qd)
+        d.qfrc_passive[:] = 0.0
+        callback(m, d)
+        want = np.asarray(_torso_qfrc(brace, torso, d.qpos[:21], d.qvel[:18]))
+        assert np.any(want != 0.0)
+        np.testing.assert_array_equal(d.qfrc_passive[:18], want)

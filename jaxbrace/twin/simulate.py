@@ -23,6 +23,8 @@ import numpy as np
 import mujoco
 from mujoco import mjx
 
+from .._one_kernel import one_kernel_call
+from .._packing import packing_of
 from .._types import Brace, State, Torso
 from .convert import (
     q_to_qpos, qacc_to_qdd, qd_to_qvel, quat_from_rotvec, state_from_mujoco,
@@ -89,14 +91,29 @@ def mujoco_forward_dynamics(model, brace: Brace, torso: Torso | None, q, qd, tau
     return np.asarray(qacc_to_qdd(q, qd, data.qacc))
 
 
+@partial(jax.jit, static_argnames=("packing",))
+def _torso_qfrc_packed(fixed, qpos, qvel, *, packing):
+    """`_torso_qfrc` of the (brace, torso) packed in `fixed` (`_packing`), as one XLA CPU
+    function (`_one_kernel`): MuJoCo calls it at each of RK4's four stages, where a call's
+    cost is its buffers and kernel launches, not its arithmetic."""
+    return one_kernel_call(_torso_qfrc.__wrapped__, *packing.unpack(fixed), qpos, qvel)
+
+
 class TorsoCallback:
-    """mjcb_passive that adds the torso wrench at every stage (restores the old callback)."""
+    """mjcb_passive that adds the torso wrench at every stage (restores the old callback).
+
+    The brace and torso are packed into one device buffer once: a call per pytree leaf cost
+    more than the wrench (2026-12-21, 2 cores: 55 -> 36 us per call with the one-kernel
+    function, the same qfrc bit for bit, `tests/test_twin_limbs.py`)."""
 
     def __init__(self, brace, torso):
         self.brace, self.torso = brace, torso
+        self._packing = packing_of((brace, torso))
+        self._fixed = jnp.asarray(self._packing.pack((brace, torso), xp=np))
 
     def __call__(self, model, data):
-        data.qfrc_passive[:18] += np.asarray(_torso_qfrc(self.brace, self.torso, data.qpos[:21], data.qvel[:18]))
+        data.qfrc_passive[:18] += np.asarray(_torso_qfrc_packed(self._fixed, data.qpos[:21], data.qvel[:18],
+                                                                packing=self._packing))
 
     def __enter__(self):
         self.previous = mujoco.get_mjcb_passive()
@@ -107,7 +124,6 @@ class TorsoCallback:
         mujoco.set_mjcb_passive(self.previous)
 
 
-_TorsoCallback = TorsoCallback  # the first version's name
 
 
 def _plant_loop(model, brace, torso, state0, n_steps, tau_fn, torso_mode):
