@@ -24,7 +24,9 @@ this interpreter knows the layout. Rules (a batched value of sample shape s is s
   ~10x slower here);
   jit, custom_jvp / custom_vjp calls, custom_linear_solve (its `solve`): bodies
   interpreted inline, so values, not custom derivatives, are what this preserves
-  (differentiating the result differentiates the arithmetic);
+  (differentiating the result differentiates the arithmetic); a one-kernel call
+  (`_one_kernel.one_kernel_call`, the step of a rollout traced here) interpreted inside a
+  call that stays marked, so XLA CPU still compiles it as one function;
   scan: its body interpreted, every carry and output batched;
   anything else (gather, scatter, random bits, while, cond, ...): the batch moved to the
   front, the operation batched by `jax.vmap`, moved back.
@@ -45,6 +47,7 @@ from jax.extend import core as jcore
 
 from ._devices import shard_batch
 from ._layout_hints import REREAD
+from ._one_kernel import batch_minor_trace
 
 _ELEMENTWISE = frozenset("""
     abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy
@@ -345,6 +348,8 @@ def _equation(eqn, vals, in_flags, size):
     if prim.name in _INLINED and _INLINED[prim.name] in params:
         inner = params[_INLINED[prim.name]]
         inner_jaxpr, inner_consts = (inner.jaxpr, inner.consts) if hasattr(inner, "consts") else (inner, ())
+        if _is_one_kernel_call(eqn):  # kept a call of its own, its body batch-minor inside
+            return _one_kernel_equation(inner_jaxpr, inner_consts, vals, in_flags, size)
         outs, out_flags = _eval(inner_jaxpr, inner_consts, vals, in_flags, size)
         if _is_reread(eqn):
             outs = [_kept_in_a_kernel(o) if f and jnp.issubdtype(o.dtype, jnp.floating) else o
@@ -358,6 +363,26 @@ def _equation(eqn, vals, in_flags, size):
         outs = _rule(prim, list(vals), list(in_flags), params, size)
         outs = outs if prim.multiple_results else [outs]
     return outs, [True] * len(outs)
+
+
+def _is_one_kernel_call(eqn) -> bool:
+    """Whether a jit equation is a `_one_kernel.one_kernel_call` (XLA CPU's marked call)."""
+    metadata = getattr(eqn.ctx, "xla_metadata", None) or {}
+    return eqn.primitive.name in ("jit", "pjit") and metadata.get("inlineable") == "false" \
+        and metadata.get("xla_cpu_small_call") == "true"
+
+
+def _one_kernel_equation(jaxpr, consts, vals, in_flags, size):
+    """A one-kernel call's body interpreted batch-minor inside a call that stays marked (the
+    caller's `eqn.ctx.manager` carries its attributes): (outputs, their batched flags)."""
+    out_flags = []
+
+    def body(*args):
+        outs, flags = _eval(jaxpr, consts, list(args), list(in_flags), size)
+        out_flags.extend(flags)
+        return list(outs)
+
+    return jax.jit(body)(*vals), out_flags
 
 
 def _eval(jaxpr, consts, args, flags, size):
@@ -416,7 +441,9 @@ def vmap_minor(fn, in_axes=0):
     evaluated with the batch as the minor axis inside (the rules: module docstring).
 
     in_axes: per positional argument 0 (batched on its leading axis), None (shared), or a
-    pytree prefix of 0 / None over the argument's leaves.
+    pytree prefix of 0 / None over the argument's leaves. A `jb.simulate` that fn calls on
+    its own arguments compiles each step as one XLA CPU function, as on arrays
+    (`jb.rollout_one_kernel`; ~0.6x the time of the per-kernel batch).
     """
     def batched(*args):
         axes = in_axes if isinstance(in_axes, (tuple, list)) else (in_axes,) * len(args)
@@ -435,8 +462,9 @@ def vmap_minor(fn, in_axes=0):
         size = sizes.pop()
         samples = [jax.ShapeDtypeStruct(np.shape(x)[1:] if a == 0 else np.shape(x), jnp.result_type(x))
                    for x, a in zip(leaves, leaf_axes)]
-        closed, out_shape = jax.make_jaxpr(lambda *flat: fn(*jax.tree.unflatten(treedef, flat)),
-                                           return_shape=True)(*samples)
+        with batch_minor_trace():  # a rollout inside compiles each step as one function
+            closed, out_shape = jax.make_jaxpr(lambda *flat: fn(*jax.tree.unflatten(treedef, flat)),
+                                               return_shape=True)(*samples)
         minor = [jnp.moveaxis(jnp.asarray(x), 0, -1) if a == 0 else x for x, a in zip(leaves, leaf_axes)]
         outs, flags = _eval(closed.jaxpr, closed.consts, minor, [a == 0 for a in leaf_axes], size)
         outs = [jnp.moveaxis(o, -1, 0) for o in _all_batched(outs, flags, size)]

@@ -40,10 +40,14 @@ $JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the per-kernel program).
 Batches keep the per-kernel program unless asked. Through `jax.vmap` it compiles only with
 the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
 time, compile 23.2 s against 25.8 s, within 3.9e-15 (with the whole scan marked, that
-gradient did not compile: "Failed to materialize symbols"). `jb.vmap_minor` cannot keep the
-marked call: its interpreter inlines every nested jit (`jaxbrace._minor_batch`), so the
-step's operations are emitted one kernel each as before (a batch of 100 patients x 1,000
-steps: the same values, and the same time within the host's noise, 5 alternating runs).
+gradient did not compile: "Failed to materialize symbols"). `jb.vmap_minor` keeps the marked
+call of a rollout it traces itself (`batch_minor_trace`, `traced_in_batch_minor`): its
+interpreter evaluates the step batch-minor inside a call that stays marked
+(`jaxbrace._minor_batch`), and it needs no compiler options (it unrolls the reductions that
+XLA would hand to YNNPACK). A batch of 100 patients x 1,000 steps on one device: 0.57-0.66x
+the per-kernel batch's time, compile 11.1 s against 13.7 s, within 5e-16 (2026-12-21, 5
+alternating runs; before that session's change its interpreter inlined the marked call, and
+the 0.87x measured then was the host's noise).
 These gains were measured once each, on a shared host.
 
 The closed loop around a plant outside JAX (`_closed_loop`) compiles its period program the
@@ -52,7 +56,10 @@ its wrench: both are called once per step or stage from Python, where each kerne
 a program with a few hundred small operations counts.
 """
 
+import contextlib
+
 import jax
+from jax._src.interpreters.partial_eval import DynamicJaxprTracer
 from jax.experimental.xla_metadata import set_xla_metadata
 
 # the attribute names of XLA CPU's call thunk path, as jaxlib 0.10 reads them
@@ -73,3 +80,26 @@ def _inlined(fn):
         with set_xla_metadata(**_INLINE_AGAIN):
             return fn(*args)
     return inner
+
+
+_BATCH_MINOR = [False]  # inside `batch_minor_trace`: a vmap_minor is tracing its function
+
+
+@contextlib.contextmanager
+def batch_minor_trace():
+    """The context in which `jb.vmap_minor` traces its function: a rollout traced there
+    compiles each step as one function (`traced_in_batch_minor`)."""
+    before, _BATCH_MINOR[0] = _BATCH_MINOR[0], True
+    try:
+        yield
+    finally:
+        _BATCH_MINOR[0] = before
+
+
+def traced_in_batch_minor(tree) -> bool:
+    """Whether the leaves of `tree` are traced by `jb.vmap_minor` itself (its jaxpr), not by
+    a transformation inside its function (a `jax.vmap`, whose one-kernel call would need
+    compiler options, or a gradient)."""
+    leaves = jax.tree.leaves(tree)
+    return _BATCH_MINOR[0] and all(type(leaf) is DynamicJaxprTracer for leaf in leaves
+                                   if isinstance(leaf, jax.core.Tracer))

@@ -54,7 +54,7 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import one_kernel_call
+from ._one_kernel import one_kernel_call, traced_in_batch_minor
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -404,14 +404,15 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     a kernel per operation (a single rollout ~1.5-1.8x faster for about the same compile time, the
     records other by round-off: `jaxbrace._one_kernel`, results/bench). None: as
     $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`: on unless the variable says
-    "fast_compile" or "default") for a call on arrays, off inside a transformation; True also
-    inside your own jit: a checkpointed gradient of one rollout through it (`Scenario.remat`)
+    "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
+    traces itself (a batch of 100 patients in ~0.6x the time), off inside another
+    transformation; True also inside your own jit: a checkpointed gradient of one rollout through it (`Scenario.remat`)
     ran in 0.63x the time; a `jax.vmap` of it compiles only with
     `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit.
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
-    if one_kernel is None:
-        one_kernel = not traced and rollout_one_kernel()
+    if one_kernel is None:  # on arrays, and traced by jb.vmap_minor itself: as the variable says
+        one_kernel = (not traced or traced_in_batch_minor(params)) and rollout_one_kernel()
     if not traced:  # a program of its own, with the rollout's compiler options
         traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
     elif one_kernel:  # traced into the caller's program

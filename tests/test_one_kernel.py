@@ -70,6 +70,32 @@ def test_simulate_takes_one_kernel_inside_a_jit_and_a_batch():
     np.testing.assert_allclose(np.asarray(got), np.asarray(jax.jit(mpe_of(False))(torsos)), rtol=1e-9)
 
 
+def _marked_calls(compiled) -> int:
+    return sum(1 for line in compiled.as_text().splitlines()
+               if " call(" in line and 'xla_cpu_small_call="true"' in line)
+
+
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+def test_vmap_minor_keeps_the_one_kernel_step_of_a_rollout_it_traces():
+    """jb.vmap_minor traces its function so that a rollout inside compiles each step as one
+    function (no compiler options needed: its reductions are unrolled, no YNNPACK fusion),
+    the values those of jax.vmap's per-kernel batch; a jax.vmap inside its function stays
+    per-kernel (that one-kernel call would need the options)."""
+    base, params, scenario = benchmark_case()
+    scenario = scenario._replace(n_steps=20)
+    torsos = jax.tree.map(lambda a: jnp.stack([a, 1.3 * a]), base.torso)
+
+    def mpe(t, seed=params.seed):
+        return jb.simulate(params._replace(torso=t, seed=seed), scenario)[1].position_mpe
+
+    minor = jax.jit(jb.vmap_minor(mpe)).lower(torsos).compile()
+    assert _marked_calls(minor) == 1
+    np.testing.assert_allclose(np.asarray(minor(torsos)), np.asarray(jax.jit(jax.vmap(mpe))(torsos)), rtol=1e-9)
+    seeds = jnp.arange(2, dtype=jnp.uint32)
+    inner = jax.jit(jb.vmap_minor(lambda t: jax.vmap(lambda s: mpe(t, s))(seeds)))
+    assert _marked_calls(inner.lower(torsos).compile()) == 0
+
+
 @pytest.mark.slow  # two gradient compiles (~24 s on 2 cores)
 @pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
 def test_a_checkpointed_gradient_through_the_one_kernel_rollout_is_the_per_kernel_gradient():
