@@ -1112,7 +1112,9 @@ def _readme(res):
         "Each timed batch run sits between two runs of MuJoCo's open loop; the ratio divides "
         "its wall time per patient-step by their mean (median over the timed runs; range in brackets). "
         "Each batch runs twice: `jax.vmap` (the batch the leading axis of every array) and "
-        "`jb.vmap_minor` (the same values, the batch the last axis inside); the targets read the faster.",
+        "`jb.vmap_minor` (the same values to round-off, the batch the last axis inside, and each step "
+        "of the rollout one XLA CPU function, as `jb.simulate` compiles it on arrays: "
+        "`jaxbrace/_one_kernel.py`); the targets read the faster.",
         "",
         "| patients | steps | batching | patient-steps/s | us per patient-step | x MuJoCo C Euler step | wall (s) | compile (s) | XLA buffers per call (MiB) |",
         "| --- | --- | --- | --- | --- | --- | --- | --- | --- |",
