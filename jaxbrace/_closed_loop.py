@@ -121,7 +121,8 @@ def _period_program(fixed_flat, carry_flat, truth: Signals, k, plant_failed, *, 
     [tau_k (N), status after step k - 1], row k - 1 packed). Period 0 has no last step: its
     row is meaningless and the status stays. Compiled as one XLA CPU function (`_one_kernel`):
     a period's few hundred small operations cost more to launch one by one than to compute
-    (2026-12-21, 2 cores, MuJoCo plant: 1.3 -> 1.0 ms per closed-loop step).
+    (2026-12-21, 2 cores, the MuJoCo plant: ~0.75x the time per closed-loop step with the
+    one-kernel torso callback; results/bench times the loop).
     """
     period = partial(_period, layout=layout, fixed_packing=fixed_packing, carry_packing=carry_packing)
     return one_kernel_call(period, fixed_flat, carry_flat, truth, k, plant_failed)

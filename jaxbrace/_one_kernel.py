@@ -59,8 +59,12 @@ a program with a few hundred small operations counts.
 import contextlib
 
 import jax
-from jax._src.interpreters.partial_eval import DynamicJaxprTracer
 from jax.experimental.xla_metadata import set_xla_metadata
+
+try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0.10 names it
+    from jax._src.interpreters.partial_eval import DynamicJaxprTracer
+except ImportError:  # another jax: no rollout traced by vmap_minor takes the one-kernel step
+    DynamicJaxprTracer = None
 
 # the attribute names of XLA CPU's call thunk path, as jaxlib 0.10 reads them
 _OUT_OF_LINE = {"inlineable": "false", "xla_cpu_small_call": "true"}
@@ -100,6 +104,7 @@ def traced_in_batch_minor(tree) -> bool:
     """Whether the leaves of `tree` are traced by `jb.vmap_minor` itself (its jaxpr), not by
     a transformation inside its function (a `jax.vmap`, whose one-kernel call would need
     compiler options, or a gradient)."""
-    leaves = jax.tree.leaves(tree)
-    return _BATCH_MINOR[0] and all(type(leaf) is DynamicJaxprTracer for leaf in leaves
-                                   if isinstance(leaf, jax.core.Tracer))
+    if not _BATCH_MINOR[0] or DynamicJaxprTracer is None:
+        return False
+    return all(type(leaf) is DynamicJaxprTracer for leaf in jax.tree.leaves(tree)
+               if isinstance(leaf, jax.core.Tracer))

@@ -406,9 +406,9 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`: on unless the variable says
     "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
     traces itself (a batch of 100 patients in ~0.6x the time), off inside another
-    transformation; True also inside your own jit: a checkpointed gradient of one rollout through it (`Scenario.remat`)
-    ran in 0.63x the time; a `jax.vmap` of it compiles only with
-    `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit.
+    transformation; True also inside your own jit: a checkpointed gradient of one rollout
+    through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap` of it compiles only
+    with `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit.
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     if one_kernel is None:  # on arrays, and traced by jb.vmap_minor itself: as the variable says
