@@ -1,7 +1,9 @@
-"""The closed-loop rollout for tuning: the core's `simulate_trajectory` with each control
-period wrapped in `jax.checkpoint` (Scenario.remat), so reverse-mode memory is one carry
-and the two linear solves' factors per step (~4 kB) instead of every intermediate of the
-Lagrangian dynamics.
+"""The closed-loop rollout for tuning: the core's rollout (`jb.simulate`'s trajectory) with
+each control period wrapped in `jax.checkpoint` (Scenario.remat), so reverse-mode memory is
+one carry and the two linear solves' factors per step (~4 kB) instead of every intermediate
+of the Lagrangian dynamics. Through `jb.simulate`, the batches that `jb.vmap_minor` evaluates
+(`objective.BatchEvaluator`: populations, Monte Carlo, sweeps) compile each step as one XLA
+CPU function; gradients trace the per-kernel rollout (`jaxbrace/_one_kernel.py`).
 """
 
 import jaxbrace as jb
@@ -9,4 +11,4 @@ import jaxbrace as jb
 
 def rollout(params: jb.SimParams, scenario: jb.Scenario, remat: bool = True) -> jb.Trajectory:
     """Closed-loop Trajectory; `remat` wraps each period in `jax.checkpoint`."""
-    return jb.simulate_trajectory(params, scenario._replace(remat=remat))
+    return jb.simulate(params, scenario._replace(remat=remat))[0]
