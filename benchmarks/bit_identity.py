@@ -21,6 +21,9 @@ were vmap d064f6ef1c01, minor 5a044e79eb44, vgrad 6d83b242614a, the single two t
 position MPEs of the batch moved by ~5e-16 relative; with XLA_FLAGS=--xla_cpu_max_isa=AVX2
 `minor` moved again, so XLA's instruction set is not the only cause). Compare fingerprints
 taken on one machine: run this on a git worktree of the base commit beside the change.
+Since the one-kernel step became the default of `jb.simulate` on arrays and of `jb.vmap_minor`
+(2026-12-21, eighth session), that AVX-512 host gives alone 63e9ab69a79f and minor
+54042facac19, the other four as before.
 """
 
 import hashlib
