@@ -33,8 +33,8 @@ the same straight-line step. The checkpointed gradient (`Scenario.remat`, the NP
 the 9 gains, 2,000 steps): 0.63x the per-kernel gradient's time (2.47x the per-kernel forward
 loss against 3.91x), compile 16.8 s against 21.5 s, the gradient within 5.6e-14 of its
 largest entry. The older emitter rounds differently from the fusion emitters (~1e-15
-relative on the pose; every number of results/ moved by less than 2e-10 relative when they
-were regenerated with it). Since 2026-12-21 it is the program of `jb.simulate` called on
+relative on the pose; regenerated with it, results/ moved by less than 2e-10 relative but
+for the tuning landscape's high-gain points, which amplify round-off 1e6-1e12 times). Since 2026-12-21 it is the program of `jb.simulate` called on
 arrays, the command line's included (`jb.rollout_one_kernel`;
 $JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the per-kernel program).
 Batches keep the per-kernel program unless asked. Through `jax.vmap` it compiles only with
