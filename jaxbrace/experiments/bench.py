@@ -209,8 +209,8 @@ def _other_program(params, scenario, one_kernel, mujoco_loop, n_mujoco, pairs):
     kernel per operation), run alternately with MuJoCo's loop: {"program", "compile_s",
     "us_per_step", "scan_body_ops", "paired_with_mujoco_euler", "records_max_rel_diff" (the
     largest difference of a float record from the default program's, relative to that
-    record's largest magnitude), "position_mpe_max_rel_diff"}; {} on a jaxlib the one-kernel
-    rollout was not measured on; and the compiled program (None)."""
+    record's largest magnitude), "position_mpe_max_rel_diff"}, and the compiled program;
+    ({}, None) on a jaxlib the one-kernel rollout was not measured on."""
     import jax
 
     import jaxbrace as jb
@@ -371,8 +371,7 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
         return {"total": 0}
     # a one-kernel rollout's step is the loop whose body calls the step's function (the block
     # loop around it has more lines); otherwise the longest body
-    marked = [w for w in whiles if any(" call(" in line and 'xla_cpu_small_call="true"' in line
-                                       for line in comps.get(w[1], []))]
+    marked = [w for w in whiles if any(_is_marked_call(line) for line in comps.get(w[1], []))]
     whiles_by_length = sorted(marked or whiles, key=lambda w: -len(comps.get(w[1], [])))
     _, body, _ = whiles_by_length[min(rank, len(whiles_by_length) - 1)]
     counts = {k: float(v) for k, v in ops(body).items()}
@@ -385,13 +384,18 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     return {"total": round(sum(counts.values()), 1), **dict(sorted(counts.items(), key=lambda x: -x[1]))}
 
 
+def _is_marked_call(line: str) -> bool:
+    """Whether an HLO instruction line is a call marked `xla_cpu_small_call` (a one-kernel call)."""
+    return " call(" in line and 'xla_cpu_small_call="true"' in line
+
+
 def _inside_one_kernel_calls(comps) -> set:
     """Names of the computations that a call marked `xla_cpu_small_call` runs, with those
     they call in turn: one XLA CPU function each (`jaxbrace/_one_kernel.py`), so the marked
     call counts as one operation of the loop around it."""
     todo = [re.search(r"to_apply=%?([\w.\-]+)", line).group(1)
             for lines in comps.values() for line in lines
-            if " call(" in line and 'xla_cpu_small_call="true"' in line and "to_apply=" in line]
+            if _is_marked_call(line) and "to_apply=" in line]
     seen = set()
     while todo:
         name = todo.pop()
