@@ -47,7 +47,7 @@ from jax.extend import core as jcore
 
 from ._devices import shard_batch
 from ._layout_hints import REREAD
-from ._one_kernel import batch_minor_trace
+from ._one_kernel import batch_minor_trace, is_one_kernel_call, one_kernel_call
 
 _ELEMENTWISE = frozenset("""
     abs acos acosh add add_any and asin asinh atan atan2 atanh cbrt ceil clamp conj copy
@@ -348,7 +348,7 @@ def _equation(eqn, vals, in_flags, size):
     if prim.name in _INLINED and _INLINED[prim.name] in params:
         inner = params[_INLINED[prim.name]]
         inner_jaxpr, inner_consts = (inner.jaxpr, inner.consts) if hasattr(inner, "consts") else (inner, ())
-        if _is_one_kernel_call(eqn):  # kept a call of its own, its body batch-minor inside
+        if is_one_kernel_call(eqn):  # kept a call of its own, its body batch-minor inside
             return _one_kernel_equation(inner_jaxpr, inner_consts, vals, in_flags, size)
         outs, out_flags = _eval(inner_jaxpr, inner_consts, vals, in_flags, size)
         if _is_reread(eqn):
@@ -365,16 +365,9 @@ def _equation(eqn, vals, in_flags, size):
     return outs, [True] * len(outs)
 
 
-def _is_one_kernel_call(eqn) -> bool:
-    """Whether a jit equation is a `_one_kernel.one_kernel_call` (XLA CPU's marked call)."""
-    metadata = getattr(eqn.ctx, "xla_metadata", None) or {}
-    return eqn.primitive.name in ("jit", "pjit") and metadata.get("inlineable") == "false" \
-        and metadata.get("xla_cpu_small_call") == "true"
-
-
 def _one_kernel_equation(jaxpr, consts, vals, in_flags, size):
-    """A one-kernel call's body interpreted batch-minor inside a call that stays marked (the
-    caller's `eqn.ctx.manager` carries its attributes): (outputs, their batched flags)."""
+    """A one-kernel call's body interpreted batch-minor inside a `one_kernel_call` of its
+    own, so that it stays one XLA CPU function: (outputs, their batched flags)."""
     out_flags = []
 
     def body(*args):
@@ -382,7 +375,7 @@ def _one_kernel_equation(jaxpr, consts, vals, in_flags, size):
         out_flags.extend(flags)
         return list(outs)
 
-    return jax.jit(body)(*vals), out_flags
+    return one_kernel_call(body, *vals), out_flags
 
 
 def _eval(jaxpr, consts, args, flags, size):

@@ -34,11 +34,12 @@ the 9 gains, 2,000 steps): 0.63x the per-kernel gradient's time (2.47x the per-k
 loss against 3.91x), compile 16.8 s against 21.5 s, the gradient within 5.6e-14 of its
 largest entry. The older emitter rounds differently from the fusion emitters (~1e-15
 relative on the pose; regenerated with it, results/ moved by less than 2e-10 relative but
-for the tuning landscape's high-gain points, which amplify round-off 1e6-1e12 times). Since 2026-12-21 it is the program of `jb.simulate` called on
-arrays, the command line's included (`jb.rollout_one_kernel`;
-$JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the per-kernel program).
-Batches keep the per-kernel program unless asked. Through `jax.vmap` it compiles only with
-the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
+for the tuning landscape's high-gain points, which amplify round-off 1e6-1e12 times).
+Since 2026-12-21 it is the program of `jb.simulate` called on arrays, the command line's
+included (`jb.rollout_one_kernel`; $JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the
+per-kernel program).
+Batches through `jax.vmap` keep the per-kernel program unless asked: there it compiles only
+with the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
 time, compile 23.2 s against 25.8 s, within 3.9e-15 (with the whole scan marked, that
 gradient did not compile: "Failed to materialize symbols"). `jb.vmap_minor` keeps the marked
 call of a rollout it traces itself (`batch_minor_trace`, `traced_in_batch_minor`): its
@@ -76,6 +77,13 @@ def one_kernel_call(fn, *args):
     and return pytrees of arrays."""
     with set_xla_metadata(**_OUT_OF_LINE):
         return jax.jit(_inlined(fn))(*args)
+
+
+def is_one_kernel_call(eqn) -> bool:
+    """Whether a jaxpr equation is a `one_kernel_call` (a jit carrying its attributes)."""
+    metadata = getattr(eqn.ctx, "xla_metadata", None) or {}
+    return eqn.primitive.name in ("jit", "pjit") and all(metadata.get(k) == v
+                                                          for k, v in _OUT_OF_LINE.items())
 
 
 def _inlined(fn):

@@ -23,11 +23,11 @@ def _compiled(scenario, params, **jit_options):
 
 
 @pytest.mark.slow  # two rollouts compiled with the command line's emitters (10-16 s on 2 cores)
-@pytest.mark.skipif(not jb.rollout_compiler_options(), reason="no preset for this jaxlib")
+@pytest.mark.skipif(not jb.rollout_compiler_options(one_kernel=False), reason="no preset for this jaxlib")
 def test_the_preset_program_computes_the_default_values_bit_for_bit():
     _, params, scenario = benchmark_case()
     scenario = scenario._replace(controller="pic", n_steps=300)
-    preset = _compiled(scenario, params, compiler_options=jb.rollout_compiler_options())
+    preset = _compiled(scenario, params, compiler_options=jb.rollout_compiler_options(one_kernel=False))
     default = _compiled(scenario, params, compiler_options=DEFAULT_PIPELINE)
     assert preset.as_text().count("fusion(") > default.as_text().count("fusion(")  # the preset is in effect
     got, want = preset(params), default(params)
