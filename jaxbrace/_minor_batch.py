@@ -263,7 +263,8 @@ def _deferred_joins(jaxpr):
     uses = collections.Counter(v for e in jaxpr.eqns for v in e.invars if isinstance(v, jcore.Var))
     uses.update(v for v in jaxpr.outvars if isinstance(v, jcore.Var))
     consumer = {v: e for e in jaxpr.eqns for v in e.invars if isinstance(v, jcore.Var) and uses[v] == 1}
-    kept = {e.outvars[0] for e in jaxpr.eqns if _is_reread(e)}  # computed once: may be read again
+    # computed once: may be read again (a transposed reread, in a gradient, may have no output)
+    kept = {v for e in jaxpr.eqns if _is_reread(e) for v in e.outvars}
     deferred = set()
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name

@@ -38,6 +38,16 @@ for the tuning landscape's high-gain points, which amplify round-off 1e6-1e12 ti
 Since 2026-12-21 it is the program of `jb.simulate` called on arrays, the command line's
 included (`jb.rollout_one_kernel`; $JAXBRACE_ROLLOUT_PRESET=fast_compile chooses the
 per-kernel program).
+Differentiated, the marked step works only when checkpointed (`Scenario.remat`, whose
+contraction derivatives the tuning and identification gradients use): the reverse-mode
+gradient of a step that is not checkpointed made XLA CPU abort the process (a failed check
+in its IR emitter, "All or none of the slices should have an explicit index"), and
+`jax.jacfwd`, which batches its tangents, did not compile ("Fusion kind not implemented").
+Such a step is therefore a `one_kernel_forward`: marked when evaluated, differentiated as
+the per-kernel step. A checkpointed gradient stays per-kernel unless asked, even where no
+batch is in sight: a `jax.jacrev` (which batches the backward pass) or a `jax.vmap` of the
+caller's own jit of it would not compile without the options above, and neither is visible
+when the rollout is traced (2026-12-21).
 Batches through `jax.vmap` keep the per-kernel program unless asked: there it compiles only
 with the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
 time, compile 23.2 s against 25.8 s, within 3.9e-15 (with the whole scan marked, that
@@ -77,6 +87,28 @@ def one_kernel_call(fn, *args):
     and return pytrees of arrays."""
     with set_xla_metadata(**_OUT_OF_LINE):
         return jax.jit(_inlined(fn))(*args)
+
+
+def one_kernel_forward(fn, *args):
+    """`one_kernel_call(fn, *args)` whose derivatives, forward or reverse, are fn's own,
+    traced per kernel. XLA CPU (jaxlib 0.10.2) aborts the process (a failed check in its IR
+    emitter) compiling the reverse-mode derivative of a marked rollout step that is not
+    checkpointed, and cannot compile a forward-mode one (`jax.jacfwd` batches its tangents:
+    "Fusion kind not implemented"); a checkpointed step (`Scenario.remat`, its contraction
+    derivatives) differentiates as a `one_kernel_call`."""
+    # a custom_jvp function may not close over tracers (fn's over the rollout's parameters,
+    # traced in a gradient): they become its explicit arguments
+    closed, hoisted = jax.closure_convert(fn, *args)
+
+    @jax.custom_jvp
+    def call(*primals):
+        return one_kernel_call(closed, *primals)
+
+    @call.defjvp
+    def _per_kernel_jvp(primals, tangents):
+        return jax.jvp(closed, primals, tangents)
+
+    return call(*args, *hoisted)
 
 
 def is_one_kernel_call(eqn) -> bool:

@@ -54,7 +54,7 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import one_kernel_call, traced_in_batch_minor
+from ._one_kernel import one_kernel_call, one_kernel_forward, traced_in_batch_minor
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -313,6 +313,7 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
     # one select for the freeze after a divergence (`loop_step`) instead of one of each per
     # leaf; the slices that unpack it fuse into their users.
     carry0 = loop_init(params, scenario)
+    in_batch_minor = traced_in_batch_minor(params)
     packing = packing_of(carry0._replace(status=None))
     rest0 = packing.pack(carry0._replace(status=None))
 
@@ -323,8 +324,11 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
         return (new_rest, new.status), record
 
     def step(carry, k_noise):
-        if one_kernel:  # the step as one function; the loop around it stays XLA's
+        if one_kernel and (scenario.remat or in_batch_minor):  # the step as one function,
+            # differentiated as one too (checkpointed); jb.vmap_minor evaluates it itself
             return one_kernel_call(period_step, carry, k_noise)
+        if one_kernel:  # the step as one function, differentiated per kernel (`one_kernel_forward`)
+            return one_kernel_forward(period_step, carry, k_noise)
         return period_step(carry, k_noise)
 
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
@@ -407,8 +411,11 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
     traces itself (a batch of 100 patients in ~0.6x the time), off inside another
     transformation; True also inside your own jit: a checkpointed gradient of one rollout
-    through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap` of it compiles only
-    with `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit.
+    through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap`, `jax.jacrev` or
+    `jb.vmap_minor` of it compiles only with
+    `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit. A rollout
+    that is not checkpointed is differentiated (forward or reverse mode) as the per-kernel
+    rollout, its values included (`_one_kernel.one_kernel_forward`).
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     if one_kernel is None:  # on arrays, and traced by jb.vmap_minor itself: as the variable says

@@ -158,6 +158,20 @@ def test_reread_is_the_identity_and_vmap_minor_keeps_it_in_a_kernel_of_its_own()
     assert divisions == [0, 1]
 
 
+def test_vmap_minor_of_a_gradient_through_a_reread_value():
+    """The gradient's transpose of a `reread` call has no output (vmap_minor read its first
+    output and raised IndexError); the values are jax.vmap's."""
+    def f(x):
+        return jnp.sum(jnp.sin(reread(2.0 * x)) * x)
+
+    x = np.random.default_rng(3).normal(size=(4, 5))
+    rereads = [len(e.outvars) for e in jax.make_jaxpr(jax.grad(f))(x[0]).jaxpr.eqns
+               if e.primitive.name in ("jit", "pjit") and e.params.get("name") == "reread"]
+    assert 0 in rereads  # the case this test is about
+    np.testing.assert_allclose(np.asarray(jax.jit(jb.vmap_minor(jax.grad(f)))(x)),
+                               np.asarray(jax.vmap(jax.grad(f))(x)), rtol=1e-14)
+
+
 def test_a_sum_over_a_stack_reduces_its_operands_without_writing_the_stack():
     """A sum of a stack over other axes (the legs' four 3 x 3 moments per platform) is the
     stack of its operands' sums: no (.., 6 legs, 4, 3, 3) array is written (its

@@ -8,10 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.extend import core as jcore
 
 import jaxbrace as jb
 from jaxbrace import _simulate
 from jaxbrace._devices import ROLLOUT_PRESET_ENV
+from jaxbrace._one_kernel import is_one_kernel_call
 from jaxbrace.experiments.bench import benchmark_case
 
 MEASURED = bool(jb.rollout_compiler_options(one_kernel=True))  # a jaxlib the attributes were measured on
@@ -114,6 +116,71 @@ def test_a_checkpointed_gradient_through_the_one_kernel_rollout_is_the_per_kerne
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9)
 
 
+def _gain_loss(params, scenario, one_kernel):
+    def loss(g):
+        c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
+        return jnp.mean(jb.simulate(params._replace(controller=c), scenario, one_kernel=one_kernel)[1].position_mpe)
+    return loss
+
+
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+@pytest.mark.parametrize("derivative", [jax.grad, pytest.param(jax.jacfwd, marks=pytest.mark.slow)])
+def test_an_unchecked_one_kernel_rollout_is_differentiated_per_kernel(derivative):
+    """Without `Scenario.remat`, a one-kernel rollout differentiated is the per-kernel one
+    (`_one_kernel.one_kernel_forward`): XLA CPU aborted the process compiling the reverse-mode
+    gradient through the marked step, and could not compile `jax.jacfwd`'s batched tangents.
+    Its values: the slow test below."""
+    _, params, scenario = benchmark_case()
+    gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
+    jaxpr = jax.make_jaxpr(derivative(_gain_loss(params, scenario._replace(n_steps=10), True)))(gains)
+    assert _marked_equations(jaxpr.jaxpr) == 0
+    forward = jax.make_jaxpr(_gain_loss(params, scenario._replace(n_steps=10), True))(gains)
+    assert _marked_equations(forward.jaxpr) == 1  # the step, once, in the scan's body
+
+
+def _marked_equations(jaxpr) -> int:
+    """One-kernel calls in a jaxpr and the jaxprs inside it."""
+    count = 0
+    for eqn in jaxpr.eqns:
+        count += is_one_kernel_call(eqn)
+        for sub in jcore.jaxprs_in_params(eqn.params):
+            count += _marked_equations(sub)
+    return count
+
+
+@pytest.mark.slow  # two gradient compiles each (~40 s on 2 cores)
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+@pytest.mark.parametrize("derivative", [jax.grad, jax.jacfwd])
+def test_an_unchecked_one_kernel_rollout_has_the_per_kernel_derivatives(derivative):
+    _, params, scenario = benchmark_case()
+    scenario = scenario._replace(n_steps=10)
+    gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
+    got = jax.jit(derivative(_gain_loss(params, scenario, True)))(gains)
+    want = jax.jit(derivative(_gain_loss(params, scenario, False)))(gains)
+    assert np.all(np.asarray(want) != 0.0)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-12)
+
+
+@pytest.mark.slow  # two batched-gradient compiles (~50 s on 2 cores)
+@pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
+def test_vmap_minor_of_a_checkpointed_one_kernel_gradient_compiles_with_the_one_kernel_options():
+    base, params, scenario = benchmark_case()
+    scenario = scenario._replace(n_steps=20, remat=True)
+    torsos = jax.tree.map(lambda a: jnp.stack([a, 1.3 * a, 0.8 * a]), base.torso)
+    gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
+
+    def per_patient(one_kernel):
+        def loss(g, t):
+            c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
+            p = params._replace(controller=c, torso=t)
+            return jnp.mean(jb.simulate(p, scenario, one_kernel=one_kernel)[1].position_mpe)
+        return lambda t: jax.grad(loss)(gains, t)
+
+    got = jax.jit(jb.vmap_minor(per_patient(True)), compiler_options=jb.rollout_compiler_options(one_kernel=True))
+    want = jax.jit(jax.vmap(per_patient(False)))(torsos)
+    np.testing.assert_allclose(np.asarray(got(torsos)), np.asarray(want), rtol=1e-9)
+
+
 @pytest.mark.slow  # two batched-gradient compiles (~50 s on 2 cores)
 @pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
 def test_a_batched_checkpointed_gradient_compiles_with_the_one_kernel_options():
@@ -174,6 +241,9 @@ def test_a_one_kernel_rollout_loaded_from_the_compile_cache_computes_the_same_re
         hashes.append(subprocess.run([sys.executable, "-c", _CACHED_ONE_KERNEL, str(tmp_path)], check=True,
                                      env=env, capture_output=True, text=True).stdout.split()[-1])
         entries.append(sorted(os.listdir(tmp_path)))
-    assert entries[0], "the first process wrote no compiled program"
-    assert entries[1] == entries[0]  # nothing compiled again
+    # the rollout's program; the metrics' compiles in about the cache's threshold (0.5 s), so
+    # that either process may write it or neither (this test failed 2 runs in 5 on 2026-12-21)
+    rollouts = [[e for e in names if e.startswith("jit_simulate_trajectory")] for names in entries]
+    assert rollouts[0], "the first process wrote no compiled rollout"
+    assert rollouts[1] == rollouts[0]  # the rollout not compiled again
     assert hashes[0] == hashes[1]
