@@ -25,6 +25,15 @@ def _noisy(params):
     return params._replace(sensors=jb.SensorParams(channel, channel, channel._replace(noise_std=jnp.full(18, 0.5))))
 
 
+def _gain_loss(params, scenario, one_kernel):
+    """loss(gains (3, 3) rows K1-K3, torso=None: params') -> the mean position MPE (%)."""
+    def loss(g, torso=None):
+        c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
+        p = params._replace(controller=c, torso=params.torso if torso is None else torso)
+        return jnp.mean(jb.simulate(p, scenario, one_kernel=one_kernel)[1].position_mpe)
+    return loss
+
+
 def _assert_same_rollout(got, want):
     for name, a, b in zip(want._fields, got, want):
         for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
@@ -105,22 +114,11 @@ def test_a_checkpointed_gradient_through_the_one_kernel_rollout_is_the_per_kerne
     scenario = scenario._replace(n_steps=40, remat=True)
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
 
-    def loss(g, one_kernel):
-        c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
-        return jnp.mean(jb.simulate(params._replace(controller=c), scenario, one_kernel=one_kernel)[1].position_mpe)
-
-    got = jax.jit(jax.grad(partial(loss, one_kernel=True))).lower(gains)
+    got = jax.jit(jax.grad(_gain_loss(params, scenario, True))).lower(gains)
     assert 'xla_cpu_small_call = "true"' in got.as_text()
-    got, want = got.compile()(gains), jax.jit(jax.grad(partial(loss, one_kernel=False)))(gains)
+    got, want = got.compile()(gains), jax.jit(jax.grad(_gain_loss(params, scenario, False)))(gains)
     assert np.all(np.asarray(want) != 0.0)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9)
-
-
-def _gain_loss(params, scenario, one_kernel):
-    def loss(g):
-        c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
-        return jnp.mean(jb.simulate(params._replace(controller=c), scenario, one_kernel=one_kernel)[1].position_mpe)
-    return loss
 
 
 @pytest.mark.skipif(not MEASURED, reason="one-kernel rollout not measured with this jaxlib")
@@ -170,11 +168,7 @@ def test_vmap_minor_of_a_checkpointed_one_kernel_gradient_compiles_with_the_one_
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
 
     def per_patient(one_kernel):
-        def loss(g, t):
-            c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
-            p = params._replace(controller=c, torso=t)
-            return jnp.mean(jb.simulate(p, scenario, one_kernel=one_kernel)[1].position_mpe)
-        return lambda t: jax.grad(loss)(gains, t)
+        return lambda t: jax.grad(_gain_loss(params, scenario, one_kernel))(gains, t)
 
     got = jax.jit(jb.vmap_minor(per_patient(True)), compiler_options=jb.rollout_compiler_options(one_kernel=True))
     want = jax.jit(jax.vmap(per_patient(False)))(torsos)
@@ -190,10 +184,7 @@ def test_a_batched_checkpointed_gradient_compiles_with_the_one_kernel_options():
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
 
     def gradient(one_kernel):
-        def loss(g, t):
-            c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
-            p = params._replace(controller=c, torso=t)
-            return jnp.mean(jb.simulate(p, scenario, one_kernel=one_kernel)[1].position_mpe)
+        loss = _gain_loss(params, scenario, one_kernel)
         return jax.grad(lambda g: jnp.mean(jax.vmap(lambda t: loss(g, t))(torsos)))
 
     got = jax.jit(gradient(True), compiler_options=jb.rollout_compiler_options(one_kernel=True))(gains)
