@@ -972,7 +972,10 @@ def _one_kernel_gradient_text(e, checkpointed) -> str:
             f"{e['compile_s']:.1f} s, and its gradient differs from the per-kernel one by "
             f"{e['gradient_max_rel_diff']:.1e} of its largest entry (the older IR emitter's round-off). "
             "Gradients and batches keep the per-kernel program unless asked (`one_kernel=True`; "
-            "`jaxbrace/_one_kernel.py`: what batches and batched gradients gave with it).")
+            "`jaxbrace/_one_kernel.py`: what batches and batched gradients gave with it): a `jax.jacrev` "
+            "of it, or a `jax.vmap` of your own jit of it, compiles only with "
+            "`jb.rollout_compiler_options(one_kernel=True)` on the outermost jit, and neither is visible "
+            "where the rollout is traced, so it cannot be the default of a gradient.")
 
 
 def _own_forward_clause(g) -> str:
