@@ -90,12 +90,13 @@ def one_kernel_call(fn, *args):
 
 
 def one_kernel_forward(fn, *args):
-    """`one_kernel_call(fn, *args)` whose derivatives, forward or reverse, are fn's own,
-    traced per kernel. XLA CPU (jaxlib 0.10.2) aborts the process (a failed check in its IR
-    emitter) compiling the reverse-mode derivative of a marked rollout step that is not
-    checkpointed, and cannot compile a forward-mode one (`jax.jacfwd` batches its tangents:
-    "Fusion kind not implemented"); a checkpointed step (`Scenario.remat`, its contraction
-    derivatives) differentiates as a `one_kernel_call`."""
+    """`one_kernel_call(fn, *args)` when evaluated; differentiated (forward or reverse mode),
+    fn itself, per kernel: a program that differentiates it computes fn's values and
+    derivatives with no marked call. XLA CPU (jaxlib 0.10.2) aborts the process (a failed
+    check in its IR emitter) compiling the reverse-mode derivative of a marked rollout step
+    that is not checkpointed, and cannot compile a forward-mode one (`jax.jacfwd` batches
+    its tangents: "Fusion kind not implemented"); a checkpointed step (`Scenario.remat`, its
+    contraction derivatives) differentiates as a `one_kernel_call`."""
     # a custom_jvp function may not close over tracers (fn's over the rollout's parameters,
     # traced in a gradient): they become its explicit arguments
     closed, hoisted = jax.closure_convert(fn, *args)
