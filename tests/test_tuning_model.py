@@ -108,3 +108,18 @@ def test_robust_objective_marks_a_diverged_patient_and_drops_its_gradient(setup)
     (_, _), g3 = O.value_and_grad(O.make_objective(base, sc, spec, cfg, torsos=good))(u0)
     np.testing.assert_allclose(np.asarray(g), np.asarray(g3) * 3 / 4, rtol=1e-9, atol=1e-12)
     assert float(loss) > cfg["loss"]["divergence"] / 4  # the penalty is in the value
+
+
+def test_only_the_nominal_reverse_mode_objective_takes_the_one_kernel_rollout(setup, monkeypatch):
+    """`make_objective`: the nominal objective prepared for reverse mode compiles its steps as
+    one function (its `value_and_grad` owns the outermost jit and sets the one-kernel options);
+    a batch of patients, a forward-mode objective and the per-kernel preset do not."""
+    cfg, base, spec = setup
+    sc = C.scenario(cfg, "npic", n_steps=10)
+    torsos = jax.tree.map(lambda a: jnp.stack([a, a]), base.torso)
+    measured = jb.rollout_one_kernel()
+    assert O.make_objective(base, sc, spec, cfg).one_kernel == measured
+    assert not O.make_objective(base, sc, spec, cfg, torsos=torsos).one_kernel
+    assert not O.make_objective(base, sc, spec, cfg, remat=False).one_kernel
+    monkeypatch.setenv(jb._devices.ROLLOUT_PRESET_ENV, "fast_compile")
+    assert not O.make_objective(base, sc, spec, cfg).one_kernel

@@ -20,8 +20,8 @@ from . import params as P
 from .rollout import rollout
 
 
-def _one(params, scenario, pressure_kpa, remat=True):
-    traj = rollout(params, scenario, remat=remat)
+def _one(params, scenario, pressure_kpa, remat=True, one_kernel=None):
+    traj = rollout(params, scenario, remat=remat, one_kernel=one_kernel)
     disp_x = params.reference.displacement[jnp.asarray(jb.X_INDICES)]
     return (losses.loss_terms(traj, params, scenario, pressure_kpa),
             jb.compute_metrics(traj, params.controller, disp_x))
@@ -35,6 +35,14 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
                    torsos=None, risk: str = "mean", remat: bool = True):
     """f(u) -> (loss, aux). torsos: a Torso with a leading patient axis, or None (nominal).
 
+    The nominal objective prepared for reverse mode (remat) compiles each step of its rollout,
+    and of the rollout's backward pass, as one XLA CPU function (`jb.simulate(...,
+    one_kernel=True)`, as $JAXBRACE_ROLLOUT_PRESET allows: `jb.rollout_one_kernel`). Its
+    gradient then runs in ~0.5x the time of the per-kernel gradient (2026-12-21, 3,000 steps),
+    within 1e-13 of it. A `jax.vmap` or `jax.jacrev` of that f compiles only with
+    `jb.rollout_compiler_options(one_kernel=True)` on the outermost jit. A batch of patients
+    keeps the per-kernel rollout.
+
     aux: dict of the loss terms (mean over patients), 'n_diverged', 'n_invalid' (diverged or a
     non-finite metric: such a patient's loss is kept, INVALID_LOSS if not finite, and its
     gradient is zero), 'flags' (OR of the patients' status flags), 'loss_per_patient'.
@@ -46,9 +54,12 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
     if torsos is not None:  # patients split over the XLA devices (of every process), u replicated;
         torsos = jb.shard_batch(torsos)  # XLA reduces the loss and its gradient across them
 
+    one_kernel = torsos is None and remat and jb.rollout_one_kernel()
+
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
-        terms, metrics = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat)
+        terms, metrics = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat,
+                              one_kernel=one_kernel or None)
         loss = losses.total(terms, weights)
         # an invalid rollout (diverged, non-finite metric) keeps its value (with the divergence
         # penalty) but gives no gradient: its sensitivities describe a frozen, absurd state
@@ -80,6 +91,7 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
     f.batch = torsos  # `value_and_grad` passes it as an argument: across processes a global
     #                   array cannot be a closed-over constant
     f.remat = remat  # prepared for reverse mode only: `value_and_grad` refuses "fwd"
+    f.one_kernel = bool(one_kernel)  # `value_and_grad` compiles it with the one-kernel options
     return f
 
 
@@ -113,8 +125,9 @@ def value_and_grad(f, mode: str = "rev"):
         def vg(u, *args):
             g, (loss, aux) = jax.jacfwd(with_value, has_aux=True)(u, *args)
             return (loss, aux), g
-    if batch is None:
-        return jax.jit(vg)
+    if batch is None:  # the nominal objective's options, as measured (see `make_objective`)
+        options = jb.rollout_compiler_options(one_kernel=True) if getattr(f, "one_kernel", False) else None
+        return jax.jit(vg, compiler_options=options)
     with_batch = jax.jit(lambda u, w, b: vg(u, w, b))
     return lambda u, patient_weights=None: with_batch(u, patient_weights, batch)
 

@@ -3,12 +3,15 @@ each control period wrapped in `jax.checkpoint` (Scenario.remat), so reverse-mod
 one carry and the two linear solves' factors per step (~4 kB) instead of every intermediate
 of the Lagrangian dynamics. Through `jb.simulate`, the batches that `jb.vmap_minor` evaluates
 (`objective.BatchEvaluator`: populations, Monte Carlo, sweeps) compile each step as one XLA
-CPU function; gradients trace the per-kernel rollout (`jaxbrace/_one_kernel.py`).
+CPU function; gradients trace the per-kernel rollout (`jaxbrace/_one_kernel.py`) but for the
+nominal objective's (`objective.make_objective`).
 """
 
 import jaxbrace as jb
 
 
-def rollout(params: jb.SimParams, scenario: jb.Scenario, remat: bool = True) -> jb.Trajectory:
-    """Closed-loop Trajectory; `remat` wraps each period in `jax.checkpoint`."""
-    return jb.simulate(params, scenario._replace(remat=remat))[0]
+def rollout(params: jb.SimParams, scenario: jb.Scenario, remat: bool = True,
+            one_kernel: bool | None = None) -> jb.Trajectory:
+    """Closed-loop Trajectory; `remat` wraps each period in `jax.checkpoint`; one_kernel as
+    `jb.simulate`'s."""
+    return jb.simulate(params, scenario._replace(remat=remat), one_kernel=one_kernel)[0]
