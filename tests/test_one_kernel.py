@@ -8,13 +8,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax.extend import core as jcore
 
 import jaxbrace as jb
 from jaxbrace import _simulate
 from jaxbrace._devices import ROLLOUT_PRESET_ENV
 from jaxbrace._one_kernel import is_one_kernel_call
-from jaxbrace.experiments.bench import benchmark_case
+from jaxbrace.experiments.bench import benchmark_case, gain_loss, traced_equations
 
 MEASURED = bool(jb.rollout_compiler_options(one_kernel=True))  # a jaxlib the attributes were measured on
 
@@ -26,12 +25,9 @@ def _noisy(params):
 
 
 def _gain_loss(params, scenario, one_kernel):
-    """loss(gains (3, 3) rows K1-K3, torso=None: params') -> the mean position MPE (%)."""
-    def loss(g, torso=None):
-        c = params.controller._replace(k1=g[0], k2=g[1], k3=g[2])
-        p = params._replace(controller=c, torso=params.torso if torso is None else torso)
-        return jnp.mean(jb.simulate(p, scenario, one_kernel=one_kernel)[1].position_mpe)
-    return loss
+    """loss(gains (3, 3) rows K1-K3, torso=None: params') -> the mean position MPE (%): the
+    bench's `gain_loss`."""
+    return lambda g, torso=None: gain_loss(params, g, scenario, torso, one_kernel=one_kernel)
 
 
 def _assert_same_rollout(got, want):
@@ -131,19 +127,10 @@ def test_an_unchecked_one_kernel_rollout_is_differentiated_per_kernel(derivative
     _, params, scenario = benchmark_case()
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
     jaxpr = jax.make_jaxpr(derivative(_gain_loss(params, scenario._replace(n_steps=10), True)))(gains)
-    assert _marked_equations(jaxpr.jaxpr) == 0
+    assert traced_equations(jaxpr.jaxpr, is_one_kernel_call) == 0
     forward = jax.make_jaxpr(_gain_loss(params, scenario._replace(n_steps=10), True))(gains)
-    assert _marked_equations(forward.jaxpr) == 1  # the step, once, in the scan's body
+    assert traced_equations(forward.jaxpr, is_one_kernel_call) == 1  # the step, once, in the scan's body
 
-
-def _marked_equations(jaxpr) -> int:
-    """One-kernel calls in a jaxpr and the jaxprs inside it."""
-    count = 0
-    for eqn in jaxpr.eqns:
-        count += is_one_kernel_call(eqn)
-        for sub in jcore.jaxprs_in_params(eqn.params):
-            count += _marked_equations(sub)
-    return count
 
 
 @pytest.mark.slow  # two gradient compiles each (~40 s on 2 cores)

@@ -58,6 +58,7 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))
+        # True, or None: jb.simulate's own choice (a batch or forward mode: per kernel)
         terms, metrics = _one(base._replace(torso=torso, controller=ctrl), scenario, p_max, remat,
                               one_kernel=one_kernel or None)
         loss = losses.total(terms, weights)

@@ -259,14 +259,19 @@ def _max_rel_diff(got, want) -> float:
     return float(np.max(np.abs(got - want)) / max(float(np.max(np.abs(want))), 1e-300))
 
 
-def traced_equations(jaxpr, primitive: str | None = None) -> int:
+def traced_equations(jaxpr, primitive=None) -> int:
     """Equations of a jaxpr, those of the jaxprs inside its equations (loop bodies, calls,
     custom rules) included: what JAX's transformations and lowering walk. primitive: count
-    only the equations of this primitive (e.g. "sqrt")."""
+    only the equations of this primitive (a name, e.g. "sqrt"), or those for which this
+    function of an equation is true (e.g. `_one_kernel.is_one_kernel_call`)."""
     from jax.extend.core import jaxprs_in_params
 
-    return sum((primitive is None or e.primitive.name == primitive)
-               + sum(traced_equations(sub, primitive) for sub in jaxprs_in_params(e.params))
+    def counted(e):
+        if primitive is None:
+            return True
+        return primitive(e) if callable(primitive) else e.primitive.name == primitive
+
+    return sum(counted(e) + sum(traced_equations(sub, primitive) for sub in jaxprs_in_params(e.params))
                for e in jaxpr.eqns)
 
 
