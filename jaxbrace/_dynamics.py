@@ -29,7 +29,8 @@ import numpy as np
 from ._kinematics import leg_geometry, ring_poses
 from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
-from ._linalg import cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
+from ._linalg import contraction_tangents_on, cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
+from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -489,15 +490,20 @@ def _brace_terms_reverse_fwd(brace, q, qd):
     return terms, (brace, q, qd, saved, () if brace_perturbed else None)
 
 
+def _instantiated(cotangents):
+    """Cotangents with each symbolic zero (an output nothing depends on) as an array of zeros."""
+    return jax.tree.map(
+        lambda c: jnp.zeros(c.shape, c.dtype) if isinstance(c, jax.custom_derivatives.SymbolicZero) else c,
+        cotangents, is_leaf=lambda c: isinstance(c, jax.custom_derivatives.SymbolicZero))
+
+
 def _is_primal(leaf):
     return isinstance(leaf, jax.custom_derivatives.CustomVJPPrimal)
 
 
 def _brace_terms_reverse_bwd(residuals, cotangents):
     brace, q, qd, saved, brace_perturbed = residuals
-    cotangents = jax.tree.map(  # an output nothing depends on has a symbolic zero cotangent
-        lambda c: jnp.zeros(c.shape, c.dtype) if isinstance(c, jax.custom_derivatives.SymbolicZero) else c,
-        cotangents, is_leaf=lambda c: isinstance(c, jax.custom_derivatives.SymbolicZero))
+    cotangents = _instantiated(cotangents)
     q_bar, qd_bar = brace_terms_cotangents(
         brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
     if brace_perturbed is None:  # the rollouts' gradients (wrt gains, torso, ...): no brace cotangent
@@ -510,4 +516,46 @@ def _brace_terms_reverse_bwd(residuals, cotangents):
 
 
 _brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd, symbolic_zeros=True)
-_brace_terms_variant = reverse_mode_variant(_brace_terms_values, _brace_terms_reverse)
+
+
+# The same adjoint as one XLA CPU function that recomputes the forward pass's intermediates
+# (`_one_kernel.one_kernel_adjoints`): the forward pass keeps only brace_terms' values, and
+# the backward step runs brace_terms' forward pass and adjoint in one function instead of
+# ~200 kernels (the checkpointed NPIC gradient's backward step: 316 -> 143 XLA operations).
+_brace_terms_one_kernel_adjoint = jax.custom_vjp(_brace_terms_values)
+
+
+def _brace_terms_one_kernel_adjoint_fwd(brace, q, qd):
+    brace_perturbed = any(leaf.perturbed for leaf in jax.tree.leaves(brace, is_leaf=_is_primal))
+    brace, q, qd = jax.tree.map(lambda leaf: leaf.value, (brace, q, qd), is_leaf=_is_primal)
+    return _brace_terms_values(brace, q, qd), (brace, q, qd, () if brace_perturbed else None)
+
+
+def _brace_terms_one_kernel_adjoint_bwd(residuals, cotangents):
+    brace, q, qd, brace_perturbed = residuals
+    cotangents = _instantiated(cotangents)
+    q_bar, qd_bar = one_kernel_unless_batched(_recomputed_cotangents, brace, q, qd, cotangents)
+    if brace_perturbed is None:
+        return None, q_bar, qd_bar
+    _, brace_pullback = jax.vjp(lambda b: _brace_terms_values(b, q, qd), brace)
+    return brace_pullback(cotangents)[0], q_bar, qd_bar
+
+
+def _recomputed_cotangents(brace, q, qd, cotangents):
+    """(q_bar, qd_bar) of `brace_terms_cotangents`, its intermediates computed again."""
+    _, saved = _brace_terms_forward(brace, q, qd)
+    saved["ring_pullback"] = jax.vjp(_ring_kinematics, saved["thetas"], saved["theta_dot"])[1]
+    return brace_terms_cotangents(brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
+
+
+_brace_terms_one_kernel_adjoint.defvjp(_brace_terms_one_kernel_adjoint_fwd, _brace_terms_one_kernel_adjoint_bwd,
+                                       symbolic_zeros=True)
+
+
+def _brace_terms_variant(brace, q, qd):
+    if contraction_tangents_on() and one_kernel_adjoints_on():
+        return _brace_terms_one_kernel_adjoint(brace, q, qd)
+    return _brace_terms_reverse_or_plain(brace, q, qd)
+
+
+_brace_terms_reverse_or_plain = reverse_mode_variant(_brace_terms_values, _brace_terms_reverse)

@@ -244,6 +244,11 @@ def contraction_tangents():
         _CONTRACTION_TANGENTS.reset(token)
 
 
+def contraction_tangents_on() -> bool:
+    """Whether `contraction_tangents()` is in force where this is traced."""
+    return _CONTRACTION_TANGENTS.get()
+
+
 def reverse_mode_variant(plain, reverse):
     """`plain(*args)`; traced inside `contraction_tangents()`, `reverse(*args)`: the same
     values with derivatives written for reverse mode."""

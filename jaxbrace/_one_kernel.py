@@ -68,8 +68,10 @@ a program with a few hundred small operations counts.
 """
 
 import contextlib
+import contextvars
 
 import jax
+import jax.numpy as jnp
 from jax.experimental.xla_metadata import set_xla_metadata
 
 try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0.10 names it
@@ -149,3 +151,75 @@ def traced_in_batch_minor(tree) -> bool:
         return False
     return all(type(leaf) is DynamicJaxprTracer for leaf in jax.tree.leaves(tree)
                if isinstance(leaf, jax.core.Tracer))
+
+
+
+def one_kernel_unless_batched(fn, *args):
+    """`fn(*args)` compiled as one XLA CPU function, like `one_kernel_call`; batched (by
+    `jax.vmap`, `jax.jacrev`, a `jax.vmap` of a jit around it), fn batched per kernel
+    instead: a batched marked call compiles only with `jb.rollout_compiler_options(
+    one_kernel=True)` on the outermost jit, which the caller's own jit does not set. For a
+    backward pass's computation (the brace's adjoint, `_dynamics`): it is not differentiable.
+
+    Only the arguments fn reads are passed to the call: XLA CPU (jaxlib 0.10.2) aborts the
+    process compiling a marked call with an unused parameter (a failed check in its IR
+    emitter, "All or none of the slices should have an explicit index": the kernel's buffer
+    table lists the slices its instructions read, and no instruction reads that parameter).
+    """
+    @jax.custom_batching.custom_vmap
+    def call(*primals):
+        return _one_kernel_call_of_read(fn, *primals)
+
+    @call.def_vmap
+    def _per_kernel(axis_size, in_batched, *primals):
+        in_axes = tuple(jax.tree.map(lambda batched: 0 if batched else None, b) for b in in_batched)
+        out = jax.vmap(fn, in_axes=in_axes, axis_size=axis_size)(*primals)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return call(*args)
+
+
+def _one_kernel_call_of_read(fn, *args):
+    """`one_kernel_call(fn, *args)` with the leaves of args that fn does not read left out
+    (zeros of their shape inside, which XLA removes with the code that would read them)."""
+    leaves, tree = jax.tree.flatten(args)
+    read = _read_inputs(jax.make_jaxpr(lambda *xs: fn(*tree.unflatten(xs)))(*leaves).jaxpr)
+
+    def on_read(*read_leaves):
+        given = iter(read_leaves)
+        full = [next(given) if r else jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x, r in zip(leaves, read)]
+        return fn(*tree.unflatten(full))
+
+    return one_kernel_call(on_read, *(x for x, r in zip(leaves, read) if r))
+
+
+def _read_inputs(jaxpr) -> list:
+    """Per input of a jaxpr: whether an output depends on it (liveness, walked backwards)."""
+    from jax.extend.core import Var
+
+    live = {v for v in jaxpr.outvars if isinstance(v, Var)}
+    for eqn in reversed(jaxpr.eqns):
+        if eqn.effects or any(v in live for v in eqn.outvars):
+            live.update(v for v in eqn.invars if isinstance(v, Var))
+    return [v in live for v in jaxpr.invars]
+
+
+_ONE_KERNEL_ADJOINTS = contextvars.ContextVar("one_kernel_adjoints", default=False)
+
+
+@contextlib.contextmanager
+def one_kernel_adjoints(enabled: bool = True):
+    """Within this block (with `_linalg.contraction_tangents()`, in a step that is not itself
+    a one-kernel call), the brace's written-out adjoint is traced as a
+    `one_kernel_unless_batched` call that recomputes the brace's forward pass
+    (`_dynamics`); also a decorator, like `contraction_tangents()`."""
+    token = _ONE_KERNEL_ADJOINTS.set(enabled)
+    try:
+        yield
+    finally:
+        _ONE_KERNEL_ADJOINTS.reset(token)
+
+
+def one_kernel_adjoints_on() -> bool:
+    """Whether `one_kernel_adjoints()` is in force where this is traced."""
+    return _ONE_KERNEL_ADJOINTS.get()

@@ -54,7 +54,7 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import one_kernel_call, one_kernel_forward, traced_in_batch_minor
+from ._one_kernel import one_kernel_adjoints, one_kernel_call, one_kernel_forward, traced_in_batch_minor
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -332,9 +332,10 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
         return period_step(carry, k_noise)
 
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
-        # backward step reuses the saved factors of the solves instead of eliminating again
-        step = jax.checkpoint(contraction_tangents()(step),
-                              policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS))
+        # backward step reuses the saved factors of the solves instead of eliminating again,
+        # and (a per-kernel step) runs the brace's adjoint as one function
+        step = one_kernel_adjoints(not one_kernel and rollout_one_kernel())(contraction_tangents()(step))
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
