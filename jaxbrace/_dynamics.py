@@ -25,12 +25,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from ._kinematics import leg_geometry, ring_poses
 from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import contraction_tangents_on, cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
 from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched
+from ._packing import packing_of
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -552,9 +554,17 @@ _brace_terms_one_kernel_adjoint.defvjp(_brace_terms_one_kernel_adjoint_fwd, _bra
                                        symbolic_zeros=True)
 
 
+BRACE_TERMS = "brace_terms"  # checkpoint name of the values of a one-kernel-adjoint brace_terms (packed)
+
+
 def _brace_terms_variant(brace, q, qd):
     if contraction_tangents_on() and one_kernel_adjoints_on():
-        return _brace_terms_one_kernel_adjoint(brace, q, qd)
+        # packed into one vector and named, so that a checkpoint policy can keep the values
+        # with one write per step: the backward step then needs no forward kernel of its own
+        # (with them recomputed: 130 XLA operations per backward step, kept: 95)
+        terms = _brace_terms_one_kernel_adjoint(brace, q, qd)
+        packing = packing_of(terms)
+        return packing.unpack(checkpoint_name(packing.pack(terms), BRACE_TERMS))
     return _brace_terms_reverse_or_plain(brace, q, qd)
 
 

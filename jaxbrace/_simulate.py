@@ -50,6 +50,7 @@ from ._control import (
     x_of,
 )
 from ._devices import rollout_compiler_options, rollout_one_kernel
+from ._dynamics import BRACE_TERMS
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
@@ -332,10 +333,10 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
         return period_step(carry, k_noise)
 
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
-        # backward step reuses the saved factors of the solves instead of eliminating again,
-        # and (a per-kernel step) runs the brace's adjoint as one function
+        # backward step reuses the saved factors of the solves instead of eliminating again;
+        # a per-kernel step runs the brace's adjoint as one function and keeps the brace's values
         step = one_kernel_adjoints(not one_kernel and rollout_one_kernel())(contraction_tangents()(step))
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS))
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS, BRACE_TERMS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
