@@ -32,7 +32,6 @@ from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import contraction_tangents_on, cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
 from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched
-from ._packing import packing_of
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -340,7 +339,10 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     Inside `contraction_tangents()` (reverse mode), traced with its adjoint written out
     (`_dynamics_adjoint.brace_terms_cotangents`, a `jax.custom_vjp`: the same operations,
     rounded alike but for XLA's fusion (~1e-16); forward mode through it raises) instead of
-    JAX's transposes of its stacks and slices.
+    JAX's transposes of its stacks and slices; within `_one_kernel.one_kernel_adjoints()` too
+    (a checkpointed per-kernel rollout step), that adjoint recomputes the intermediates and
+    runs as one XLA CPU function, and the values are packed and named `BRACE_TERMS` for the
+    step's checkpoint policy to keep.
     """
     return _brace_terms_variant(brace, q, qd)
 
@@ -554,17 +556,17 @@ _brace_terms_one_kernel_adjoint.defvjp(_brace_terms_one_kernel_adjoint_fwd, _bra
                                        symbolic_zeros=True)
 
 
-BRACE_TERMS = "brace_terms"  # checkpoint name of the values of a one-kernel-adjoint brace_terms (packed)
+BRACE_TERMS = "brace_terms"  # checkpoint name of the values of a one-kernel-adjoint brace_terms
 
 
 def _brace_terms_variant(brace, q, qd):
     if contraction_tangents_on() and one_kernel_adjoints_on():
-        # packed into one vector and named, so that a checkpoint policy can keep the values
-        # with one write per step: the backward step then needs no forward kernel of its own
-        # (with them recomputed: 130 XLA operations per backward step, kept: 95)
+        # named, so that a checkpoint policy can keep the values: the backward step then
+        # needs no forward kernel of its own (with them recomputed: 130 XLA operations per
+        # backward step, kept: 95). Each array on its own: packed into one vector, the
+        # unpacking's transpose (a pad and add over the vector) cost more than three writes.
         terms = _brace_terms_one_kernel_adjoint(brace, q, qd)
-        packing = packing_of(terms)
-        return packing.unpack(checkpoint_name(packing.pack(terms), BRACE_TERMS))
+        return jax.tree.map(lambda x: checkpoint_name(x, BRACE_TERMS), terms)
     return _brace_terms_reverse_or_plain(brace, q, qd)
 
 

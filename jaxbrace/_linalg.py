@@ -225,10 +225,25 @@ def _mm_unrolled(a, b):
     return out
 
 
-_CONTRACTION_TANGENTS = contextvars.ContextVar("contraction_tangents", default=False)
+def trace_time_flag(name: str):
+    """A flag that traced code reads: (setting, on): `setting(enabled=True)` a context
+    manager (also a decorator) in force for what is traced within it, `on()` its value there."""
+    flag = contextvars.ContextVar(name, default=False)
+
+    @contextlib.contextmanager
+    def setting(enabled: bool = True):
+        token = flag.set(enabled)
+        try:
+            yield
+        finally:
+            flag.reset(token)
+
+    return setting, flag.get
 
 
-@contextlib.contextmanager
+_contraction_tangents_setting, contraction_tangents_on = trace_time_flag("contraction_tangents")
+
+
 def contraction_tangents():
     """Within this block, `mv` and `mm` are traced with contraction derivatives
     (`with_dot_tangent`), the dynamics' cross product with its cotangents written out
@@ -236,24 +251,16 @@ def contraction_tangents():
     solves with derivatives by their own factors (`_factor_tangent_solve`), each through
     `reverse_mode_variant`: for code that will be differentiated in reverse mode only. The
     choice is made when a function is traced; evaluating is unchanged, bit for bit. Also a decorator (`contraction_tangents()(fn)`), as `simulate_trajectory`
-    wraps its step when `Scenario.remat` is set."""
-    token = _CONTRACTION_TANGENTS.set(True)
-    try:
-        yield
-    finally:
-        _CONTRACTION_TANGENTS.reset(token)
-
-
-def contraction_tangents_on() -> bool:
-    """Whether `contraction_tangents()` is in force where this is traced."""
-    return _CONTRACTION_TANGENTS.get()
+    wraps its step when `Scenario.remat` is set. `contraction_tangents_on()`: whether it is in
+    force."""
+    return _contraction_tangents_setting()
 
 
 def reverse_mode_variant(plain, reverse):
     """`plain(*args)`; traced inside `contraction_tangents()`, `reverse(*args)`: the same
     values with derivatives written for reverse mode."""
     def chosen(*args):
-        return (reverse if _CONTRACTION_TANGENTS.get() else plain)(*args)
+        return (reverse if contraction_tangents_on() else plain)(*args)
     return chosen
 
 

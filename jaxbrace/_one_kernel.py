@@ -48,6 +48,25 @@ the per-kernel step. A checkpointed gradient stays per-kernel unless asked, even
 batch is in sight: a `jax.jacrev` (which batches the backward pass) or a `jax.vmap` of the
 caller's own jit of it would not compile without the options above, and neither is visible
 when the rollout is traced (2026-12-21).
+The per-kernel checkpointed step (the default of a gradient) runs the brace's written-out
+adjoint as one function all the same (`one_kernel_unless_batched`, within
+`one_kernel_adjoints()`, which `jb.simulate` sets for a checkpointed per-kernel step when
+`Scenario.adjoint` is "one_kernel", its default, and `jb.rollout_one_kernel()`): the call
+recomputes the brace's forward intermediates and runs the adjoint, and the step keeps the
+brace's values from the forward pass (`_dynamics`). When batched it is a
+`jax.custom_batching.custom_vmap` whose rule is the per-kernel adjoint, so neither
+`jax.jacrev` nor a `jax.vmap` of the caller's jit meets a batched marked call. The NPIC
+gradient's backward step went from 316 to 95 XLA operations; 2,000 steps took 0.905x then
+0.917x the time (the call; the kept values), alternating in one process (2026-12-21). A
+gradient that a `jax.vmap` batches (16 patients x 300 steps) ran 1.12x (1.04-1.26x) as long
+as with `Scenario.adjoint="per_kernel"` (the adjoint's kernels and the values recomputed, as
+before): the batched jobs (robust tuning, per-patient tuning) ask for that.
+Its abort, and a cause: XLA CPU (jaxlib 0.10.2) aborts the process ("All or none of the
+slices should have an explicit index") compiling a marked call one of whose parameters no
+instruction reads, as the adjoint's call had (a brace field); the kernel's buffer table
+lists only the slices its instructions read. `one_kernel_unless_batched` passes only the
+arguments its function reads. Whether the reverse-mode abort above had the same cause is
+not checked.
 Batches through `jax.vmap` keep the per-kernel program unless asked: there it compiles only
 with the options above; the checkpointed gradient of 16 vmapped patients x 300 steps ran 0.88x the
 time, compile 23.2 s against 25.8 s, within 3.9e-15 (with the whole scan marked, that
@@ -68,11 +87,12 @@ a program with a few hundred small operations counts.
 """
 
 import contextlib
-import contextvars
 
 import jax
 import jax.numpy as jnp
 from jax.experimental.xla_metadata import set_xla_metadata
+
+from ._linalg import trace_time_flag
 
 try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0.10 names it
     from jax._src.interpreters.partial_eval import DynamicJaxprTracer
@@ -204,22 +224,13 @@ def _read_inputs(jaxpr) -> list:
     return [v in live for v in jaxpr.invars]
 
 
-_ONE_KERNEL_ADJOINTS = contextvars.ContextVar("one_kernel_adjoints", default=False)
+_one_kernel_adjoints_setting, one_kernel_adjoints_on = trace_time_flag("one_kernel_adjoints")
 
 
-@contextlib.contextmanager
 def one_kernel_adjoints(enabled: bool = True):
     """Within this block (with `_linalg.contraction_tangents()`, in a step that is not itself
     a one-kernel call), the brace's written-out adjoint is traced as a
     `one_kernel_unless_batched` call that recomputes the brace's forward pass
-    (`_dynamics`); also a decorator, like `contraction_tangents()`."""
-    token = _ONE_KERNEL_ADJOINTS.set(enabled)
-    try:
-        yield
-    finally:
-        _ONE_KERNEL_ADJOINTS.reset(token)
-
-
-def one_kernel_adjoints_on() -> bool:
-    """Whether `one_kernel_adjoints()` is in force where this is traced."""
-    return _ONE_KERNEL_ADJOINTS.get()
+    (`_dynamics`); also a decorator, like `contraction_tangents()`.
+    `one_kernel_adjoints_on()`: whether it is in force."""
+    return _one_kernel_adjoints_setting(enabled)

@@ -97,6 +97,9 @@ class SimParams(NamedTuple):
     faults: Faults | None = None  # injected sensor and actuator faults (`_faults`); None = none
 
 
+ADJOINTS = ("one_kernel", "per_kernel")  # Scenario.adjoint: the checkpointed step's brace adjoint
+
+
 class Scenario(NamedTuple):
     """Static structure of a run (hashable: Python scalars, strings and tuples only)."""
 
@@ -111,6 +114,11 @@ class Scenario(NamedTuple):
     # derivatives of the small products and the solves (`contraction_tangents`; forward
     # mode through it raises a TypeError: use remat=False for jvp / jacfwd)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
+    adjoint: str = "one_kernel"  # one of ADJOINTS, with remat: "one_kernel", the brace's adjoint
+    # as one XLA CPU function and its values kept (~9.5 kB per step with the solves'; a single
+    # gradient in ~0.85x the time); "per_kernel", the adjoint's ~200 kernels and the values
+    # recomputed (~4 kB): for gradients that a jax.vmap batches, which ran in ~0.9x the time
+    # of the one-kernel adjoint's batched (per-kernel) form (2026-12-21, `_one_kernel`)
 
 
 class GuardState(NamedTuple):
@@ -139,6 +147,8 @@ def _check_scenario(scenario: Scenario):
                          f"is not one of {ACCELERATION_SOURCES}")
     if not (scenario.n_steps > 0 and scenario.dt > 0):
         raise ValueError("scenario: n_steps and dt must be positive")
+    if scenario.adjoint not in ADJOINTS:
+        raise ValueError(f"scenario.adjoint: {scenario.adjoint!r} is not one of {ADJOINTS}")
     lat = scenario.sensors.latency
     if len(lat) != 3 or not all(isinstance(n, int) and n >= 0 for n in lat):
         raise ValueError(f"scenario.sensors.latency: expected 3 integers >= 0, got {lat!r}")
@@ -335,7 +345,8 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
         # backward step reuses the saved factors of the solves instead of eliminating again;
         # a per-kernel step runs the brace's adjoint as one function and keeps the brace's values
-        step = one_kernel_adjoints(not one_kernel and rollout_one_kernel())(contraction_tangents()(step))
+        adjoint_as_one = scenario.adjoint == "one_kernel" and not one_kernel and rollout_one_kernel()
+        step = one_kernel_adjoints(adjoint_as_one)(contraction_tangents()(step))
         step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS, BRACE_TERMS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps

@@ -61,10 +61,10 @@ def test_a_marked_backward_with_an_unread_argument_compiles_and_batches_per_kern
     np.testing.assert_allclose(np.asarray(jacobian), np.diag(3.0 * np.asarray(x) ** 2), rtol=1e-15)
 
 
-def _npic_gradient_jaxpr(n_steps):
+def _npic_gradient_jaxpr(n_steps, adjoint="one_kernel"):
     _, params, scenario = benchmark_case()
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
-    sc = scenario._replace(n_steps=n_steps, remat=True)
+    sc = scenario._replace(n_steps=n_steps, remat=True, adjoint=adjoint)
     return jax.make_jaxpr(jax.grad(lambda g: gain_loss(params, g, sc)))(gains).jaxpr
 
 
@@ -73,19 +73,27 @@ def test_the_checkpointed_gradient_traces_the_brace_adjoint_as_one_marked_call(m
     # only traced here (compiling a gradient takes ~20 s); the values: the slow test below
     marked = traced_equations(_npic_gradient_jaxpr(11), is_one_kernel_call)
     assert marked == 1  # the backward step's brace adjoint, once, in the backward scan's body
+    assert traced_equations(_npic_gradient_jaxpr(12, adjoint="per_kernel"), is_one_kernel_call) == 0
     monkeypatch.setattr(_simulate, "rollout_one_kernel", lambda: False)  # $JAXBRACE_ROLLOUT_PRESET=fast_compile
-    assert traced_equations(_npic_gradient_jaxpr(12), is_one_kernel_call) == 0
+    assert traced_equations(_npic_gradient_jaxpr(13), is_one_kernel_call) == 0
+
+
+def test_an_unknown_adjoint_is_refused_by_name():
+    _, params, scenario = benchmark_case()
+    with pytest.raises(ValueError, match="scenario.adjoint: 'fused' is not one of"):
+        _simulate.simulate_trajectory(params, scenario._replace(n_steps=5, adjoint="fused"))
 
 
 @pytest.mark.slow  # six gradient compiles (~2 min on 2 cores)
 @pytest.mark.skipif(not MEASURED, reason="one-kernel calls not measured with this jaxlib")
-def test_the_one_kernel_adjoint_gives_the_per_kernel_derivatives(monkeypatch):
+def test_the_one_kernel_adjoint_gives_the_per_kernel_derivatives():
     base, params, scenario = benchmark_case()
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
     torsos = jax.tree.map(lambda a: jnp.stack([a, 1.3 * a]), base.torso)
-    sc = scenario._replace(n_steps=40, remat=True)
 
-    def derivatives():  # reverse mode, jax.jacrev (a batched backward pass), jax.vmap of a jit
+    def derivatives(adjoint):  # reverse mode, jax.jacrev (a batched backward pass), jax.vmap of a jit
+        sc = scenario._replace(n_steps=40, remat=True, adjoint=adjoint)
+
         def loss(g, torso=None):
             return gain_loss(params, g, sc, torso)
 
@@ -93,10 +101,7 @@ def test_the_one_kernel_adjoint_gives_the_per_kernel_derivatives(monkeypatch):
         jacobian = jax.jit(jax.jacrev(lambda g: jnp.stack([loss(g), loss(g) ** 2])))(gains)
         return grad(gains), jacobian, jax.vmap(grad, in_axes=(None, 0))(gains, torsos)
 
-    got = derivatives()
-    monkeypatch.setattr(_simulate, "rollout_one_kernel", lambda: False)  # the per-kernel adjoint
-    jax.clear_caches()
-    want = derivatives()
+    got, want = derivatives("one_kernel"), derivatives("per_kernel")
     assert np.all(np.asarray(want[0]) != 0.0)
     for a, b in zip(got, want):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
