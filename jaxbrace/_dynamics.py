@@ -340,9 +340,9 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     (`_dynamics_adjoint.brace_terms_cotangents`, a `jax.custom_vjp`: the same operations,
     rounded alike but for XLA's fusion (~1e-16); forward mode through it raises) instead of
     JAX's transposes of its stacks and slices; within `_one_kernel.one_kernel_adjoints()` too
-    (a checkpointed per-kernel rollout step), that adjoint recomputes the intermediates and
-    runs as one XLA CPU function, and the values are packed and named `BRACE_TERMS` for the
-    step's checkpoint policy to keep.
+    (a checkpointed per-kernel rollout step with `Scenario.adjoint="one_kernel"`), that adjoint
+    recomputes the intermediates and runs as one XLA CPU function, and the values are named
+    `BRACE_TERMS` for the step's checkpoint policy to keep.
     """
     return _brace_terms_variant(brace, q, qd)
 
@@ -523,9 +523,10 @@ _brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd, 
 
 
 # The same adjoint as one XLA CPU function that recomputes the forward pass's intermediates
-# (`_one_kernel.one_kernel_adjoints`): the forward pass keeps only brace_terms' values, and
-# the backward step runs brace_terms' forward pass and adjoint in one function instead of
-# ~200 kernels (the checkpointed NPIC gradient's backward step: 316 -> 143 XLA operations).
+# (`_one_kernel.one_kernel_adjoints`, Scenario.adjoint="one_kernel"): the forward pass keeps
+# only brace_terms' values, and the backward step runs brace_terms' forward pass and adjoint
+# in one function instead of ~200 kernels (the NPIC gradient's backward step: 316 -> 91 XLA
+# operations with the values kept).
 _brace_terms_one_kernel_adjoint = jax.custom_vjp(_brace_terms_values)
 
 

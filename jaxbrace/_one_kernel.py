@@ -48,19 +48,19 @@ the per-kernel step. A checkpointed gradient stays per-kernel unless asked, even
 batch is in sight: a `jax.jacrev` (which batches the backward pass) or a `jax.vmap` of the
 caller's own jit of it would not compile without the options above, and neither is visible
 when the rollout is traced (2026-12-21).
-The per-kernel checkpointed step (the default of a gradient) runs the brace's written-out
-adjoint as one function all the same (`one_kernel_unless_batched`, within
-`one_kernel_adjoints()`, which `jb.simulate` sets for a checkpointed per-kernel step when
-`Scenario.adjoint` is "one_kernel", its default, and `jb.rollout_one_kernel()`): the call
-recomputes the brace's forward intermediates and runs the adjoint, and the step keeps the
-brace's values from the forward pass (`_dynamics`). When batched it is a
-`jax.custom_batching.custom_vmap` whose rule is the per-kernel adjoint, so neither
-`jax.jacrev` nor a `jax.vmap` of the caller's jit meets a batched marked call. The NPIC
-gradient's backward step went from 316 to 95 XLA operations; 2,000 steps took 0.905x then
-0.917x the time (the call; the kept values), alternating in one process (2026-12-21). A
-gradient that a `jax.vmap` batches (16 patients x 300 steps) ran 1.12x (1.04-1.26x) as long
-as with `Scenario.adjoint="per_kernel"` (the adjoint's kernels and the values recomputed, as
-before): the batched jobs (robust tuning, per-patient tuning) ask for that.
+A per-kernel checkpointed step can run the brace's written-out adjoint as one function
+(`Scenario.adjoint="one_kernel"`, opt-in: `one_kernel_unless_batched` within
+`one_kernel_adjoints()`, which `jb.simulate` sets for such a step when
+`jb.rollout_one_kernel()`): the call recomputes the brace's forward intermediates and runs
+the adjoint, and the step keeps the brace's values from the forward pass (`_dynamics`). When
+batched it is a `jax.custom_batching.custom_vmap` whose rule is the per-kernel adjoint, so
+neither `jax.jacrev` nor a `jax.vmap` of the caller's jit meets a batched marked call. The
+NPIC gradient's backward step goes from 316 to 91 XLA operations. Measured on 2 cores
+(2026-12-21, 2,000 steps, alternating in one process): 0.905x then 0.917x the time (the
+call; the kept values, 9 rounds each, host load ~1), but 1.02x (0.67-1.27x, 21 rounds) on a
+loaded host (load 1.2 with nothing of ours running), and 5-8 s more compile (25.8 against
+33.6 s in that run); a gradient that `jax.vmap` batches (16 patients x 300 steps) ran 1.12x
+(1.04-1.26x) as long. So it is not the default.
 Its abort, and a cause: XLA CPU (jaxlib 0.10.2) aborts the process ("All or none of the
 slices should have an explicit index") compiling a marked call one of whose parameters no
 instruction reads, as the adjoint's call had (a brace field); the kernel's buffer table

@@ -114,11 +114,11 @@ class Scenario(NamedTuple):
     # derivatives of the small products and the solves (`contraction_tangents`; forward
     # mode through it raises a TypeError: use remat=False for jvp / jacfwd)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
-    adjoint: str = "one_kernel"  # one of ADJOINTS, with remat: "one_kernel", the brace's adjoint
-    # as one XLA CPU function and its values kept (~9.5 kB per step with the solves'; a single
-    # gradient in ~0.85x the time); "per_kernel", the adjoint's ~200 kernels and the values
-    # recomputed (~4 kB): for gradients that a jax.vmap batches, which ran in ~0.9x the time
-    # of the one-kernel adjoint's batched (per-kernel) form (2026-12-21, `_one_kernel`)
+    adjoint: str = "per_kernel"  # one of ADJOINTS, with remat: "per_kernel", the brace's adjoint as
+    # its ~200 kernels and its values recomputed in the backward step; "one_kernel", the adjoint
+    # as one XLA CPU function and the values kept (~9.5 kB per step with the solves' ~4 kB): a
+    # single gradient in 0.9-1.02x the time but ~5-8 s more compile; batched by jax.vmap, 1.12x
+    # the time (2026-12-21, `_one_kernel`)
 
 
 class GuardState(NamedTuple):

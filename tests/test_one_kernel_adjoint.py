@@ -1,6 +1,7 @@
-"""The checkpointed gradient's brace adjoint as one XLA CPU function
-(`_one_kernel.one_kernel_unless_batched`, `_dynamics._brace_terms_one_kernel_adjoint`): the
-same derivatives as the per-kernel adjoint, batched per kernel, and no process abort."""
+"""The checkpointed gradient's brace adjoint as one XLA CPU function (`Scenario.adjoint =
+"one_kernel"`, opt-in: `_one_kernel.one_kernel_unless_batched`,
+`_dynamics._brace_terms_one_kernel_adjoint`): the same derivatives as the per-kernel adjoint
+(the default), batched per kernel, and no process abort."""
 
 import jax
 import jax.numpy as jnp
@@ -73,7 +74,8 @@ def test_the_checkpointed_gradient_traces_the_brace_adjoint_as_one_marked_call(m
     # only traced here (compiling a gradient takes ~20 s); the values: the slow test below
     marked = traced_equations(_npic_gradient_jaxpr(11), is_one_kernel_call)
     assert marked == 1  # the backward step's brace adjoint, once, in the backward scan's body
-    assert traced_equations(_npic_gradient_jaxpr(12, adjoint="per_kernel"), is_one_kernel_call) == 0
+    default = _simulate.Scenario().adjoint
+    assert traced_equations(_npic_gradient_jaxpr(12, adjoint=default), is_one_kernel_call) == 0
     monkeypatch.setattr(_simulate, "rollout_one_kernel", lambda: False)  # $JAXBRACE_ROLLOUT_PRESET=fast_compile
     assert traced_equations(_npic_gradient_jaxpr(13), is_one_kernel_call) == 0
 

@@ -55,8 +55,6 @@ def make_objective(base: jb.SimParams, scenario: jb.Scenario, spec: P.Spec, cfg:
         torsos = jb.shard_batch(torsos)  # XLA reduces the loss and its gradient across them
 
     one_kernel = torsos is None and remat and jb.rollout_one_kernel()
-    if torsos is not None:  # a batched gradient: the per-kernel adjoint runs it faster (Scenario.adjoint)
-        scenario = scenario._replace(adjoint="per_kernel")
 
     def per_patient(torso, u):
         ctrl = P.set_(spec, base.controller, P.to_physical(spec, u))

@@ -375,9 +375,12 @@ def scan_body_op_count(hlo_text: str, rank: int = 0) -> dict:
     if not whiles:
         return {"total": 0}
     # a one-kernel rollout's step is the loop whose body calls the step's function (the block
-    # loop around it has more lines); otherwise the longest body
+    # loop around it has more lines); otherwise the longest body. The loops with a marked call
+    # come first (a checkpointed gradient's backward loop, whose brace adjoint is one), then
+    # the others by length (its forward pass)
     marked = [w for w in whiles if any(_is_marked_call(line) for line in comps.get(w[1], []))]
-    whiles_by_length = sorted(marked or whiles, key=lambda w: -len(comps.get(w[1], [])))
+    whiles_by_length = (sorted(marked, key=lambda w: -len(comps.get(w[1], [])))
+                        + sorted((w for w in whiles if w not in marked), key=lambda w: -len(comps.get(w[1], []))))
     _, body, _ = whiles_by_length[min(rank, len(whiles_by_length) - 1)]
     counts = {k: float(v) for k, v in ops(body).items()}
     for outer, inner, line in whiles:  # the block loop around the step loop
@@ -858,10 +861,7 @@ def _backward_ops_sentence(res) -> str:
         return "several times the forward step's XLA operations"
     single = _per_kernel_entry(res["single"])["scan_body_ops"]["total"]
     text = (f"{ops['total']:.0f} XLA operations per step ({ops['total'] / single:.1f}x "
-            "the per-kernel forward step's: the brace's written-out adjoint, which recomputes the "
-            "brace's forward intermediates, runs as one XLA CPU function among them "
-            "(`_one_kernel.one_kernel_unless_batched`; batched, per kernel), the brace's values are "
-            "kept from the forward pass, the small products' derivatives are contractions and the "
+            "the per-kernel forward step's; the small products' derivatives are contractions there and the "
             "solves' derivatives reuse their factors, `jaxbrace._linalg.contraction_tangents`)")
     forward = mode.get("second_loop_body_ops")  # absent before 2026-12-18
     if forward is None:
@@ -869,9 +869,12 @@ def _backward_ops_sentence(res) -> str:
     total = (ops["total"] + forward["total"]) / single
     return (text + f"; with the gradient's forward pass ({forward['total']:.0f} operations, the "
             f"step and the values it keeps) that is {total:.1f}x the rollout's operations. "
-            "Before the adjoint ran as one function (2026-12-21), the backward step was 316 "
-            "operations and the gradient 3.39x the forward rollout: the adjoint's ~200 kernels "
-            "were 43 % of the gradient's time (`python benchmarks/profile_step.py 0 500 --grad`)")
+            "A checkpointed gradient runs each step twice (the forward pass and its "
+            "recomputation) and then the step's transpose, which needs about one operation "
+            "per operand of each product: that puts its floor near 3x the rollout's "
+            "operations, so the 3x target would need a nearly free transpose or no "
+            "recomputation (keeping every intermediate instead: the 'reverse, no checkpoint' "
+            "row below, whose stores cost more than the recomputation)")
 
 
 def _paired_sentence(p) -> str:
@@ -1078,7 +1081,7 @@ def _readme(res):
         "computes the values that a kernel reads several times per element (sin and cos, the "
         "pivoting's picked row, the arms and rotations: `_layout_hints.reread`) in kernels of "
         f"their own; {_batched_target_sentence(res)}). Reverse mode adds a backward step: checkpointed, the "
-        f"step's transpose with what it needs of the forward step recomputed, {_backward_ops_sentence(res)}. "
+        f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
         f"JAX's tracing and lowering of the rollout's {_count(s.get('traced_equations'))} traced "

@@ -457,8 +457,7 @@ def tune_population(base, scenario, ident, cfg, noise_std, log, iters=TUNE_ITERS
     n = th.shape[0]
     p = with_force_noise(base, noise_std)._replace(controller=base.controller._replace(feedforward=th[0]))
     batch = broadcast(p, n)._replace(seed=jnp.asarray(seed0 + np.arange(n), dtype=jnp.uint32))
-    # vmapped gradients: the per-kernel adjoint runs them faster (Scenario.adjoint)
-    sc = scenario._replace(controller="pic_feedforward", n_steps=CONTROL_STEPS, remat=True, adjoint="per_kernel")
+    sc = scenario._replace(controller="pic_feedforward", n_steps=CONTROL_STEPS, remat=True)
     targets = jb.TuningTargets(jnp.asarray(POSITION_TOL * MOVE_M), jnp.asarray(PRESSURE_LIMIT_KPA))
     hold_from = int(round(float(base.reference.move_duration) / scenario.dt))
     key = ("tune", sc, iters, hold_from)
