@@ -564,7 +564,7 @@ def _brace_terms_variant(brace, q, qd):
     if contraction_tangents_on() and one_kernel_adjoints_on():
         # named, so that a checkpoint policy can keep the values: the backward step then
         # needs no forward kernel of its own (with them recomputed: 130 XLA operations per
-        # backward step, kept: 95). Each array on its own: packed into one vector, the
+        # backward step, kept: 91). Each array on its own: packed into one vector, the
         # unpacking's transpose (a pad and add over the vector) cost more than three writes.
         terms = _brace_terms_one_kernel_adjoint(brace, q, qd)
         return jax.tree.map(lambda x: checkpoint_name(x, BRACE_TERMS), terms)
