@@ -482,16 +482,28 @@ def _brace_terms_values(brace: Brace, q, qd) -> BraceTerms:
 _brace_terms_reverse = jax.custom_vjp(_brace_terms_values)
 
 
-def _brace_terms_reverse_fwd(brace, q, qd):
-    # (symbolic_zeros=True: every leaf arrives as a CustomVJPPrimal, its value and whether it is
-    # differentiated)
+def _primal_values(brace, q, qd):
+    """(brace, q, qd, () if the brace is differentiated else None) of a custom_vjp forward
+    rule's arguments (symbolic_zeros=True: every leaf arrives as a CustomVJPPrimal, its value
+    and whether it is differentiated; the last item tells the backward pass by the
+    residuals' structure)."""
     brace_perturbed = any(leaf.perturbed for leaf in jax.tree.leaves(brace, is_leaf=_is_primal))
     brace, q, qd = jax.tree.map(lambda leaf: leaf.value, (brace, q, qd), is_leaf=_is_primal)
+    return brace, q, qd, () if brace_perturbed else None
+
+
+def _forward_with_intermediates(brace, q, qd):
+    """(BraceTerms, the intermediates of `brace_terms_cotangents`, the rings' pullback included)."""
     terms, saved = _brace_terms_forward(brace, q, qd)
     # the rings' kinematics linearised here, with the forward pass (XLA merges the two evaluations)
     saved["ring_pullback"] = jax.vjp(_ring_kinematics, saved["thetas"], saved["theta_dot"])[1]
-    # whether the brace is differentiated, told to the backward pass by the residuals' structure
-    return terms, (brace, q, qd, saved, () if brace_perturbed else None)
+    return terms, saved
+
+
+def _brace_terms_reverse_fwd(brace, q, qd):
+    brace, q, qd, brace_perturbed = _primal_values(brace, q, qd)
+    terms, saved = _forward_with_intermediates(brace, q, qd)
+    return terms, (brace, q, qd, saved, brace_perturbed)
 
 
 def _instantiated(cotangents):
@@ -510,6 +522,11 @@ def _brace_terms_reverse_bwd(residuals, cotangents):
     cotangents = _instantiated(cotangents)
     q_bar, qd_bar = brace_terms_cotangents(
         brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
+    return _with_brace_cotangent(brace_perturbed, brace, q, qd, cotangents, q_bar, qd_bar)
+
+
+def _with_brace_cotangent(brace_perturbed, brace, q, qd, cotangents, q_bar, qd_bar):
+    """The backward rules' result: (brace_bar or None, q_bar, qd_bar)."""
     if brace_perturbed is None:  # the rollouts' gradients (wrt gains, torso, ...): no brace cotangent
         return None, q_bar, qd_bar
     # The brace's own cotangent by JAX's transposes. Traced only where the brace is
@@ -531,25 +548,20 @@ _brace_terms_one_kernel_adjoint = jax.custom_vjp(_brace_terms_values)
 
 
 def _brace_terms_one_kernel_adjoint_fwd(brace, q, qd):
-    brace_perturbed = any(leaf.perturbed for leaf in jax.tree.leaves(brace, is_leaf=_is_primal))
-    brace, q, qd = jax.tree.map(lambda leaf: leaf.value, (brace, q, qd), is_leaf=_is_primal)
-    return _brace_terms_values(brace, q, qd), (brace, q, qd, () if brace_perturbed else None)
+    brace, q, qd, brace_perturbed = _primal_values(brace, q, qd)
+    return _brace_terms_values(brace, q, qd), (brace, q, qd, brace_perturbed)
 
 
 def _brace_terms_one_kernel_adjoint_bwd(residuals, cotangents):
     brace, q, qd, brace_perturbed = residuals
     cotangents = _instantiated(cotangents)
     q_bar, qd_bar = one_kernel_unless_batched(_recomputed_cotangents, brace, q, qd, cotangents)
-    if brace_perturbed is None:
-        return None, q_bar, qd_bar
-    _, brace_pullback = jax.vjp(lambda b: _brace_terms_values(b, q, qd), brace)
-    return brace_pullback(cotangents)[0], q_bar, qd_bar
+    return _with_brace_cotangent(brace_perturbed, brace, q, qd, cotangents, q_bar, qd_bar)
 
 
 def _recomputed_cotangents(brace, q, qd, cotangents):
     """(q_bar, qd_bar) of `brace_terms_cotangents`, its intermediates computed again."""
-    _, saved = _brace_terms_forward(brace, q, qd)
-    saved["ring_pullback"] = jax.vjp(_ring_kinematics, saved["thetas"], saved["theta_dot"])[1]
+    _, saved = _forward_with_intermediates(brace, q, qd)
     return brace_terms_cotangents(brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
 
 
