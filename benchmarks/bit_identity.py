@@ -61,6 +61,7 @@ def main():
     t4 = time.perf_counter()
     grad = fingerprint(gradient.compile()(gains))
     t5 = time.perf_counter()
+    gradpk = fingerprint(jax.jit(jax.grad(lambda g: gain_loss(params, g, checkpointed, one_kernel=False)))(gains))
 
     torsos = _patients(base.torso, 8)
     position_mpe = lambda t: jb.simulate(params._replace(torso=t), scenario)[1].position_mpe  # noqa: E731
@@ -68,7 +69,7 @@ def main():
     minor = fingerprint(jax.jit(jb.vmap_minor(position_mpe))(torsos))
     vgrad = fingerprint(jax.jit(jax.vmap(jax.grad(lambda g, t: gain_loss(params, g, checkpointed, t)),
                                          in_axes=(None, 0)))(gains, torsos))
-    print(f"roll {roll} alone {alone} grad {grad} vmap {vmap} minor {minor} vgrad {vgrad} | lower roll {t1 - t0:.2f} "
+    print(f"roll {roll} alone {alone} grad {grad} gradpk {gradpk} vmap {vmap} minor {minor} vgrad {vgrad} | lower roll {t1 - t0:.2f} "
           f"grad {t4 - t3:.2f} s, compile + run roll {t2 - t1:.2f} grad {t5 - t4:.2f} s")
 
 

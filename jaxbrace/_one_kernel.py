@@ -88,8 +88,11 @@ a program with a few hundred small operations counts.
 
 import contextlib
 
+import numpy as np
+
 import jax
 import jax.numpy as jnp
+from jax.custom_derivatives import SymbolicZero
 from jax.experimental.xla_metadata import set_xla_metadata
 
 from ._linalg import trace_time_flag
@@ -98,6 +101,11 @@ try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0
     from jax._src.interpreters.partial_eval import DynamicJaxprTracer
 except ImportError:  # another jax: no rollout traced by vmap_minor takes the one-kernel step
     DynamicJaxprTracer = None
+try:  # the trace being built now and jax.vmap's trace, as jax 0.10 names them
+    from jax._src.core import trace_ctx as _trace_ctx
+    from jax._src.interpreters.batching import BatchTrace as _BatchTrace
+except ImportError:  # another jax: every rollout counts as batched (`batched_here`)
+    _trace_ctx = _BatchTrace = None
 
 # the attribute names of XLA CPU's call thunk path, as jaxlib 0.10 reads them
 _OUT_OF_LINE = {"inlineable": "false", "xla_cpu_small_call": "true"}
@@ -174,6 +182,20 @@ def traced_in_batch_minor(tree) -> bool:
 
 
 
+def batched_here() -> bool:
+    """Whether what is traced now is batched in sight: inside a `jax.vmap` (one of the traces
+    around it) or `jb.vmap_minor`'s trace. A jit traced under a vmap counts (its trace
+    stands on the vmap's); a jit traced alone and then vmapped (from JAX's cache) does not."""
+    if _BATCH_MINOR[0] or _trace_ctx is None:
+        return True
+    trace = _trace_ctx.trace
+    while trace is not None:
+        if isinstance(trace, _BatchTrace):
+            return True
+        trace = getattr(trace, "parent_trace", None)
+    return False
+
+
 def one_kernel_unless_batched(fn, *args):
     """`fn(*args)` compiled as one XLA CPU function, like `one_kernel_call`; batched (by
     `jax.vmap`, `jax.jacrev`, a `jax.vmap` of a jit around it), fn batched per kernel
@@ -201,16 +223,45 @@ def one_kernel_unless_batched(fn, *args):
 
 def _one_kernel_call_of_read(fn, *args):
     """`one_kernel_call(fn, *args)` with the leaves of args that fn does not read left out
-    (zeros of their shape inside, which XLA removes with the code that would read them)."""
+    (zeros of their shape inside, which XLA removes with the code that would read them), and
+    the leaves of each argument passed as one flat vector per dtype (`_packed`): XLA's own
+    simplifications inside the call may leave a parameter unread though fn reads it (a
+    select whose two sides agree), and a vector of many leaves keeps a reader."""
     leaves, tree = jax.tree.flatten(args)
     read = _read_inputs(jax.make_jaxpr(lambda *xs: fn(*tree.unflatten(xs)))(*leaves).jaxpr)
+    arg_of = [i for i, arg in enumerate(args) for _ in jax.tree.leaves(arg)]
+    groups = [[x for x, r, a in zip(leaves, read, arg_of) if r and a == i] for i in range(len(args))]
+    packed = [_packed(g) for g in groups]
 
-    def on_read(*read_leaves):
-        given = iter(read_leaves)
+    def on_read(*vectors):
+        given = iter([x for (_, layout), v in zip(packed, vectors) for x in _unpacked(v, layout)])
         full = [next(given) if r else jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x, r in zip(leaves, read)]
         return fn(*tree.unflatten(full))
 
-    return one_kernel_call(on_read, *(x for x, r in zip(leaves, read) if r))
+    return one_kernel_call(on_read, *(v for v, _ in packed))
+
+
+def _packed(leaves):
+    """leaves as one flat vector per dtype (a 1-D leaf alone of its dtype passes as it is):
+    (vectors, layout), `_unpacked(vectors, layout)` gives the leaves back."""
+    dtypes = sorted({jnp.result_type(x) for x in leaves}, key=str)
+    vectors = []
+    for d in dtypes:
+        same = [x for x in leaves if jnp.result_type(x) == d]
+        vectors.append(same[0] if len(same) == 1 and jnp.ndim(same[0]) == 1
+                       else jnp.concatenate([jnp.ravel(x) for x in same]))
+    layout = []
+    offsets = [0] * len(dtypes)
+    for x in leaves:
+        i = dtypes.index(jnp.result_type(x))
+        layout.append((i, offsets[i], jnp.shape(x)))
+        offsets[i] += int(np.prod(jnp.shape(x)))
+    return vectors, layout
+
+
+def _unpacked(vectors, layout):
+    """The leaves of `_packed`'s (vectors, layout)."""
+    return [vectors[i][o:o + int(np.prod(shape))].reshape(shape) for i, o, shape in layout]
 
 
 def _read_inputs(jaxpr) -> list:
@@ -234,3 +285,79 @@ def one_kernel_adjoints(enabled: bool = True):
     (`_dynamics`); also a decorator, like `contraction_tangents()`.
     `one_kernel_adjoints_on()`: whether it is in force."""
     return _one_kernel_adjoints_setting(enabled)
+
+
+def one_kernel_checkpoint(fn, *args):
+    """fn(*args) as one XLA CPU function; in reverse mode, checkpointed: the forward pass
+    keeps only args, and the backward pass recomputes fn's linearisation (one function,
+    whose residuals it packs into a few vectors) and runs its transpose (a second). Only the
+    inputs that the caller differentiates are linearised, and only the outputs whose
+    cotangents are not zero are transposed. Batched (`jax.vmap`, `jax.jacrev`, a `jax.vmap`
+    of a jit around it), each runs per kernel (`one_kernel_unless_batched`). A
+    `jax.custom_vjp`: forward mode through it raises. fn may close over tracers (a
+    gradient's parameters): they are its arguments here, passed apart from args (in a scan,
+    they do not change from step to step)."""
+    closed, hoisted = jax.closure_convert(fn, *args)
+    leaves, tree = jax.tree.flatten((*args, *hoisted))
+    n_args = len(jax.tree.leaves(args))
+    perturbed_of, residual_layout = [], []  # set when fwd and the linearisation are traced
+
+    def flat(*xs):
+        return closed(*tree.unflatten(xs))
+
+    def by_role(xs, perturbed):  # (step-varying, invariant) x (differentiated, not)
+        roles = [(i < n_args, p) for i, p in enumerate(perturbed)]
+        return [[x for x, r in zip(xs, roles) if r == role]
+                for role in ((True, True), (False, True), (True, False), (False, False))]
+
+    def merged(groups, perturbed):
+        given = [iter(g) for g in groups]
+        order = {(True, True): 0, (False, True): 1, (True, False): 2, (False, False): 3}
+        return [next(given[order[(i < n_args, p)]]) for i, p in enumerate(perturbed)]
+
+    @jax.custom_vjp
+    def call(*xs):
+        return one_kernel_unless_batched(lambda step, fixed: flat(*step, *fixed), xs[:n_args], xs[n_args:])
+
+    def fwd(*xs):
+        values = [x.value for x in xs]
+        perturbed_of[:] = [x.perturbed for x in xs]
+        out = one_kernel_unless_batched(lambda step, fixed: flat(*step, *fixed), values[:n_args], values[n_args:])
+        return out, values
+
+    def bwd(values, ct):
+        perturbed = list(perturbed_of)
+        ct_leaves, ct_tree = jax.tree.flatten(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
+        live = [not isinstance(c, SymbolicZero) and jnp.result_type(c) != jax.dtypes.float0 for c in ct_leaves]
+
+        def linearized(*groups):
+            def of_varying(*varying):
+                split = [list(varying[:len(groups[0])]), list(varying[len(groups[0]):]), groups[2], groups[3]]
+                return flat(*merged(split, perturbed))
+            pullback = jax.vjp(of_varying, *groups[0], *groups[1])[1]
+            res, res_tree = jax.tree.flatten(pullback)
+            vectors, layout = _packed(res)
+            residual_layout[:] = [res_tree, layout]
+            return vectors
+
+        def transposed(vectors, live_cts):
+            res_tree, layout = residual_layout
+            pullback = res_tree.unflatten(_unpacked(vectors, layout))
+            given = iter(live_cts)
+            full = [next(given) if l else _zero_cotangent(c) for c, l in zip(ct_leaves, live)]
+            return pullback(ct_tree.unflatten(full))
+
+        vectors = one_kernel_unless_batched(linearized, *by_role(values, perturbed))
+        cts = iter(one_kernel_unless_batched(transposed, vectors, [c for c, l in zip(ct_leaves, live) if l]))
+        return tuple(next(cts) if p else None for p in perturbed)
+
+    call.defvjp(fwd, bwd, symbolic_zeros=True)
+    return call(*leaves)
+
+
+def _zero_cotangent(c):
+    """The zero cotangent of an output whose cotangent is c (a SymbolicZero or float0)."""
+    aval = c.aval if isinstance(c, SymbolicZero) else jax.typeof(c)
+    if aval.dtype == jax.dtypes.float0 or not jnp.issubdtype(aval.dtype, jnp.inexact):
+        return np.zeros(aval.shape, jax.dtypes.float0)
+    return jnp.zeros(aval.shape, aval.dtype)

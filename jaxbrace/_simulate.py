@@ -55,7 +55,8 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import one_kernel_adjoints, one_kernel_call, one_kernel_forward, traced_in_batch_minor
+from ._one_kernel import (batched_here, one_kernel_adjoints, one_kernel_call, one_kernel_checkpoint, one_kernel_forward,
+                          traced_in_batch_minor)
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -109,10 +110,13 @@ class Scenario(NamedTuple):
     integrator: str = "semi_implicit_euler"
     acceleration_source: str = "model"
     record_full: bool = False  # also record q, qd, qdd, tau (18,) per step
-    remat: bool = False  # for reverse mode only: jax.checkpoint each period, keeping the carry
-    # and the two linear solves' results and factors per step (~4 kB), with contraction
-    # derivatives of the small products and the solves (`contraction_tangents`; forward
-    # mode through it raises a TypeError: use remat=False for jvp / jacfwd)
+    remat: bool = False  # for reverse mode only: each period checkpointed, with contraction
+    # derivatives of the small products and the solves (`contraction_tangents`; forward mode
+    # through it raises a TypeError: use remat=False for jvp / jacfwd). Per kernel (a batch, or
+    # $JAXBRACE_ROLLOUT_PRESET=fast_compile): jax.checkpoint keeping the carry and the two
+    # linear solves' results and factors per step (~4 kB); a single gradient (`simulate`):
+    # the step and, in the backward pass, its linearisation and its transpose each one XLA
+    # CPU function, keeping the carry (`_one_kernel.one_kernel_checkpoint`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
     adjoint: str = "per_kernel"  # one of ADJOINTS, with remat: "per_kernel", the brace's adjoint as
     # its ~200 kernels and its values recomputed in the backward step; "one_kernel", the adjoint
@@ -314,9 +318,12 @@ def simulate_trajectory(params: SimParams, scenario: Scenario) -> Trajectory:
     return _trajectory(params, scenario)
 
 
-def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False) -> Trajectory:
+def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False,
+                checkpoint_one_kernel: bool = False) -> Trajectory:
     """`simulate_trajectory`; one_kernel (static): each step of its scan compiled as one XLA
-    CPU function (`_one_kernel`: faster rollouts and gradients, other round-off)."""
+    CPU function (`_one_kernel`: faster rollouts and gradients, other round-off);
+    checkpoint_one_kernel (static, with scenario.remat and not one_kernel): each step a
+    `one_kernel_checkpoint` (its reverse-mode derivative one function per pass too)."""
     _check_scenario(scenario)
     check_reference(params.reference)
 
@@ -335,6 +342,8 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
         return (new_rest, new.status), record
 
     def step(carry, k_noise):
+        if checkpoint_one_kernel:  # one function each: the step; its linearisation; its transpose
+            return one_kernel_checkpoint(period_step, carry, k_noise)
         if one_kernel and (scenario.remat or in_batch_minor):  # the step as one function,
             # differentiated as one too (checkpointed); jb.vmap_minor evaluates it itself
             return one_kernel_call(period_step, carry, k_noise)
@@ -342,12 +351,14 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False)
             return one_kernel_forward(period_step, carry, k_noise)
         return period_step(carry, k_noise)
 
-    if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes; the
-        # backward step reuses the saved factors of the solves instead of eliminating again;
-        # a per-kernel step runs the brace's adjoint as one function and keeps the brace's values
-        adjoint_as_one = scenario.adjoint == "one_kernel" and not one_kernel and rollout_one_kernel()
+    if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes
+        per_kernel = not (one_kernel or checkpoint_one_kernel)
+        adjoint_as_one = scenario.adjoint == "one_kernel" and per_kernel and rollout_one_kernel()
         step = one_kernel_adjoints(adjoint_as_one)(contraction_tangents()(step))
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS, BRACE_TERMS))
+        if not checkpoint_one_kernel:  # the backward step reuses the saved factors of the
+            # solves instead of eliminating again; a per-kernel step that runs the brace's
+            # adjoint as one function keeps the brace's values too
+            step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS, BRACE_TERMS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
@@ -398,6 +409,14 @@ def _compiled_alone(one_kernel: bool):
 _simulate_trajectory_alone = {one_kernel: _compiled_alone(one_kernel) for one_kernel in (False, True)}
 
 
+@partial(jax.jit, static_argnames=("scenario",))
+def simulate_trajectory_checkpointed(params: SimParams, scenario: Scenario) -> Trajectory:
+    """`simulate_trajectory` of a checkpointed scenario (scenario.remat) whose gradient is not
+    batched: each step a `_one_kernel.one_kernel_checkpoint` (`simulate`'s choice). A jit of
+    its own, so that its trace is cached apart from the per-kernel one."""
+    return _trajectory(params, scenario, checkpoint_one_kernel=True)
+
+
 def _rollout_metrics(traj: Trajectory, ctrl: ControllerParams, displacement):
     """`compute_metrics` of a rollout; displacement (18,) the reference's move."""
     return compute_metrics(traj, ctrl, x_of(displacement))
@@ -431,12 +450,18 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     rollout, its values included (`_one_kernel.one_kernel_forward`).
     """
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
+    checkpoint_one_kernel = False
     if one_kernel is None:  # on arrays, and traced by jb.vmap_minor itself: as the variable says
         one_kernel = (not traced or traced_in_batch_minor(params)) and rollout_one_kernel()
+        # a checkpointed rollout traced for a gradient that no jax.vmap batches (in sight)
+        checkpoint_one_kernel = traced and scenario.remat and not one_kernel and rollout_one_kernel() \
+            and not batched_here()
     if not traced:  # a program of its own, with the rollout's compiler options
         traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
     elif one_kernel:  # traced into the caller's program
         traj = _trajectory(params, scenario, one_kernel=True)
+    elif checkpoint_one_kernel:
+        traj = simulate_trajectory_checkpointed(params, scenario)
     else:
         traj = simulate_trajectory(params, scenario)
     metrics = _rollout_metrics if traced else _rollout_metrics_alone

@@ -63,10 +63,13 @@ def test_a_marked_backward_with_an_unread_argument_compiles_and_batches_per_kern
 
 
 def _npic_gradient_jaxpr(n_steps, adjoint="one_kernel"):
+    """The per-kernel checkpointed gradient's jaxpr (a single gradient's default is the
+    one-kernel checkpoint, `tests/test_one_kernel_checkpoint.py`; the adjoint applies to the
+    per-kernel one: a batch's, or asked for by one_kernel=False)."""
     _, params, scenario = benchmark_case()
     gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
     sc = scenario._replace(n_steps=n_steps, remat=True, adjoint=adjoint)
-    return jax.make_jaxpr(jax.grad(lambda g: gain_loss(params, g, sc)))(gains).jaxpr
+    return jax.make_jaxpr(jax.grad(lambda g: gain_loss(params, g, sc, one_kernel=False)))(gains).jaxpr
 
 
 @pytest.mark.skipif(not MEASURED, reason="one-kernel calls not measured with this jaxlib")
@@ -97,7 +100,7 @@ def test_the_one_kernel_adjoint_gives_the_per_kernel_derivatives():
         sc = scenario._replace(n_steps=40, remat=True, adjoint=adjoint)
 
         def loss(g, torso=None):
-            return gain_loss(params, g, sc, torso)
+            return gain_loss(params, g, sc, torso, one_kernel=False)
 
         grad = jax.jit(jax.grad(loss))
         jacobian = jax.jit(jax.jacrev(lambda g: jnp.stack([loss(g), loss(g) ** 2])))(gains)
