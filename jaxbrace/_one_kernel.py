@@ -44,10 +44,30 @@ gradient of a step that is not checkpointed made XLA CPU abort the process (a fa
 in its IR emitter, "All or none of the slices should have an explicit index"), and
 `jax.jacfwd`, which batches its tangents, did not compile ("Fusion kind not implemented").
 Such a step is therefore a `one_kernel_forward`: marked when evaluated, differentiated as
-the per-kernel step. A checkpointed gradient stays per-kernel unless asked, even where no
-batch is in sight: a `jax.jacrev` (which batches the backward pass) or a `jax.vmap` of the
-caller's own jit of it would not compile without the options above, and neither is visible
-when the rollout is traced (2026-12-21).
+the per-kernel step. A checkpointed step marked as `one_kernel_call` (`jb.simulate(...,
+one_kernel=True)`, opt-in) is differentiated by JAX through the marked call: a `jax.jacrev`
+(which batches the backward pass) or a `jax.vmap` of the caller's own jit of it does not
+compile without the options above, and neither is visible when the rollout is traced.
+Since 2026-12-22 a single checkpointed gradient is one-kernel by default all the same:
+`jb.simulate`, traced with `Scenario.remat` where no `jax.vmap` is in sight
+(`batched_here`), makes each step a `one_kernel_checkpoint`, a `jax.custom_vjp` whose
+forward pass is one marked call and whose backward pass is two, the step's linearisation
+(of the inputs the caller differentiates only: without that, the linearisation covered every
+parameter of the brace and the gradient ran 1.3x the per-kernel gradient's time) and its
+transpose (of the non-zero cotangents only), each a `one_kernel_unless_batched`, so a batch
+that was not in sight (a `jax.jacrev`, a `jax.vmap` of a jit traced alone) runs them per
+kernel and needs no options. A jax.vmap in sight keeps the per-kernel program, bit for bit,
+so that the batched jobs' results do not move. Measured on 2 cores (2026-12-22, the NPIC
+loss wrt K1-K3, 2,000 steps, alternating in one process with the forward rollout, 9 rounds,
+host load ~0.8): 2.70x the forward (2.32-3.52) against 3.47x (2.54-5.66) per kernel and
+2.64x (1.76-3.16) for `one_kernel=True`; compile 25.3 s against 26.5 s and 21.1 s; XLA
+temporaries 5.5 MiB against 13.6; the gradient within 9.2e-14 of the per-kernel one. The
+backward step's recomputation in one function with its transpose instead of two calls ran
+slower (2.53x against 2.38x in one comparison) and compiled longer (31.7 s against 25.9 s).
+A marked call's arguments are passed as one flat vector per argument and dtype
+(`_one_kernel_call_of_read`): with a parameter per leaf, XLA's simplifications inside the
+transpose's call left a residual parameter unread (its reader, a select, simplified away)
+and the process aborted (below).
 A per-kernel checkpointed step can run the brace's written-out adjoint as one function
 (`Scenario.adjoint="one_kernel"`, opt-in: `one_kernel_unless_batched` within
 `one_kernel_adjoints()`, which `jb.simulate` sets for such a step when

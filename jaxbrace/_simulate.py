@@ -442,7 +442,13 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`: on unless the variable says
     "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
     traces itself (a batch of 100 patients in ~0.6x the time), off inside another
-    transformation; True also inside your own jit: a checkpointed gradient of one rollout
+    transformation but for a checkpointed gradient (`Scenario.remat`) with no `jax.vmap` in
+    sight: its steps, and in its backward pass their linearisations and transposes, are one
+    XLA CPU function each (`_one_kernel.one_kernel_checkpoint`; 0.78x the per-kernel
+    gradient's time in the bench's NPIC case, 2026-12-22), and run per kernel if batched
+    after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed.
+    False: per kernel, also there (a batch's checkpointed gradient is that program, bit for
+    bit). True also inside your own jit: a checkpointed gradient of one rollout
     through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap`, `jax.jacrev` or
     `jb.vmap_minor` of it compiles only with
     `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit. A rollout

@@ -3,8 +3,10 @@ each control period wrapped in `jax.checkpoint` (Scenario.remat), so reverse-mod
 one carry and the two linear solves' factors per step (~4 kB) instead of every intermediate
 of the Lagrangian dynamics. Through `jb.simulate`, the batches that `jb.vmap_minor` evaluates
 (`objective.BatchEvaluator`: populations, Monte Carlo, sweeps) compile each step as one XLA
-CPU function; gradients trace the per-kernel rollout (`jaxbrace/_one_kernel.py`) but for the
-nominal objective's (`objective.make_objective`).
+CPU function; a batch's gradients (robust tuning) trace the per-kernel rollout, a single
+gradient (the Pareto fronts') its steps and backward steps one function each
+(`jb.simulate`, `jaxbrace/_one_kernel.py`), and the nominal objective's the one-kernel
+rollout asked for (`objective.make_objective`).
 """
 
 import jaxbrace as jb

@@ -235,6 +235,7 @@ def _other_program(params, scenario, one_kernel, mujoco_loop, n_mujoco, pairs):
 
 
 ONE_KERNEL_GRADIENT = "reverse, checkpointed, one-kernel rollout (opt-in)"
+PER_KERNEL_GRADIENT = "reverse, checkpointed, per kernel (a batch's program)"
 
 
 def _one_kernel_gradient(params, gains0, scenario, compiled, gradient, checkpointed_gradient, pairs):
@@ -640,6 +641,9 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         "reverse, no checkpoint": jax.jit(jax.grad(lambda g: loss(g, scg))),
         "forward (9 tangents)": jax.jit(jax.jacfwd(lambda g: loss(g, scg))),
     }
+    if jb.rollout_one_kernel():  # the default above is one-kernel per pass; a batch's is per kernel
+        modes[PER_KERNEL_GRADIENT] = jax.jit(jax.grad(
+            lambda g: gain_loss(params, g, scg._replace(remat=True), one_kernel=False)))
     if jb.rollout_compiler_options(one_kernel=True):  # opt-in, beside the targets (other round-off)
         modes[ONE_KERNEL_GRADIENT] = jax.jit(jax.grad(
             lambda g: gain_loss(params, g, scg._replace(remat=True), one_kernel=True)))
@@ -799,6 +803,10 @@ def _targets(res):
     add("reverse-mode gradient (checkpointed) / forward rollout",
         g["reverse, checkpointed"]["multiple_of_forward"], 3.0, "<=", "x",
         g["reverse, checkpointed"].get("paired_with_forward"))
+    per_kernel = g.get(PER_KERNEL_GRADIENT)
+    if per_kernel:  # beside the target: the program a batch of gradients gets
+        add("reverse-mode gradient (checkpointed), per kernel (a batch's program, `one_kernel=False`) / "
+            "forward rollout", per_kernel["multiple_of_forward"], 3.0, "<=", "x", per_kernel["paired_with_forward"])
     one = g.get(ONE_KERNEL_GRADIENT)
     if one:  # beside the target, as the one-kernel rollout's row
         add("reverse-mode gradient (checkpointed) through the one-kernel rollout (opt-in, "
@@ -852,10 +860,26 @@ def _fmt(v, digits=3):
     return str(v)
 
 
-def _backward_ops_sentence(res) -> str:
-    """The checkpointed gradient's steps in XLA operations beside the rollout's, and the
-    bound that puts on its multiple."""
-    mode = res["gradients"]["modes"].get("reverse, checkpointed", {})
+def _backward_sentence(res) -> str:
+    """How the checkpointed gradient runs its steps (README): one function per pass, or per kernel."""
+    modes = res["gradients"]["modes"]
+    if PER_KERNEL_GRADIENT not in modes:  # a bench.json of before 2026-12-22, or the per-kernel preset
+        return f"checkpointed, the recomputed forward step and its transpose, {_backward_ops_sentence(res)}"
+    ops = modes["reverse, checkpointed"].get("longest_loop_body_ops", {}).get("total", float("nan"))
+    return ("checkpointed: the default for a single gradient (`jb.simulate` traced in `jax.grad`, no "
+            "`jax.vmap` in sight; `jaxbrace._one_kernel.one_kernel_checkpoint`) runs each step of the "
+            "forward pass as one XLA CPU function and each step of the backward pass as two, the step's "
+            "linearisation (of the differentiated inputs only) and its transpose (of the non-zero "
+            f"cotangents only): {ops:.1f} XLA operations per backward step. A batch of gradients (a "
+            "`jax.vmap` in sight), `one_kernel=False` or `JAXBRACE_ROLLOUT_PRESET=fast_compile` get the "
+            "per-kernel program, the recomputed forward step and its transpose, "
+            f"{_backward_ops_sentence(res, PER_KERNEL_GRADIENT)}")
+
+
+def _backward_ops_sentence(res, name="reverse, checkpointed") -> str:
+    """The per-kernel checkpointed gradient's steps in XLA operations beside the rollout's, and
+    the bound that puts on its multiple."""
+    mode = res["gradients"]["modes"].get(name, {})
     ops = mode.get("longest_loop_body_ops")  # absent in a bench.json of before 2026-12-17
     if ops is None:
         return "several times the forward step's XLA operations"
@@ -979,11 +1003,11 @@ def _one_kernel_gradient_text(e, checkpointed) -> str:
             "each step of its forward pass and of its backward pass runs as one XLA CPU function. It compiles in "
             f"{e['compile_s']:.1f} s, and its gradient differs from the per-kernel one by "
             f"{e['gradient_max_rel_diff']:.1e} of its largest entry (the older IR emitter's round-off). "
-            "Gradients and batches keep the per-kernel program unless asked (`one_kernel=True`; "
-            "`jaxbrace/_one_kernel.py`: what batches and batched gradients gave with it): a `jax.jacrev` "
-            "of it, or a `jax.vmap` of your own jit of it, compiles only with "
-            "`jb.rollout_compiler_options(one_kernel=True)` on the outermost jit, and neither is visible "
-            "where the rollout is traced, so it cannot be the default of a gradient.")
+            "It is `jax.checkpoint` of the marked step (the nominal tuning objective's, "
+            "`tuning.objective.make_objective`): a `jax.jacrev` of it, or a `jax.vmap` of your own jit "
+            "of it, compiles only with `jb.rollout_compiler_options(one_kernel=True)` on the outermost "
+            "jit. The default checkpointed gradient (the first row) needs no options: its marked calls "
+            "are `jax.custom_batching.custom_vmap`s that run per kernel once batched.")
 
 
 def _own_forward_clause(g) -> str:
@@ -1080,8 +1104,8 @@ def _readme(res):
         "the legs' mass-matrix moments and point forces without writing their per-leg arrays and "
         "computes the values that a kernel reads several times per element (sin and cos, the "
         "pivoting's picked row, the arms and rotations: `_layout_hints.reread`) in kernels of "
-        f"their own; {_batched_target_sentence(res)}). Reverse mode adds a backward step: checkpointed, the "
-        f"recomputed forward step and its transpose, {_backward_ops_sentence(res)}. "
+        f"their own; {_batched_target_sentence(res)}). Reverse mode adds a backward step, "
+        f"{_backward_sentence(res)}. "
         "Compile times are XLA compiling the unrolled 6 x 6 eliminations and "
         "the model (and, for the gradient, its transpose): "
         f"JAX's tracing and lowering of the rollout's {_count(s.get('traced_equations'))} traced "
