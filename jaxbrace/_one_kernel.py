@@ -51,19 +51,27 @@ compile without the options above, and neither is visible when the rollout is tr
 Since 2026-12-22 a single checkpointed gradient is one-kernel by default all the same:
 `jb.simulate`, traced with `Scenario.remat` where no `jax.vmap` is in sight
 (`batched_here`), makes each step a `one_kernel_checkpoint`, a `jax.custom_vjp` whose
-forward pass is one marked call and whose backward pass is two, the step's linearisation
-(of the inputs the caller differentiates only: without that, the linearisation covered every
-parameter of the brace and the gradient ran 1.3x the per-kernel gradient's time) and its
-transpose (of the non-zero cotangents only), each a `one_kernel_unless_batched`, so a batch
-that was not in sight (a `jax.jacrev`, a `jax.vmap` of a jit traced alone) runs them per
-kernel and needs no options. A jax.vmap in sight keeps the per-kernel program, bit for bit,
-so that the batched jobs' results do not move. Measured on 2 cores (2026-12-22, the NPIC
-loss wrt K1-K3, 2,000 steps, alternating in one process with the forward rollout, 9 rounds,
-host load ~0.8): 2.70x the forward (2.32-3.52) against 3.47x (2.54-5.66) per kernel and
-2.64x (1.76-3.16) for `one_kernel=True`; compile 25.3 s against 26.5 s and 21.1 s; XLA
-temporaries 5.5 MiB against 13.6; the gradient within 9.2e-14 of the per-kernel one. The
-backward step's recomputation in one function with its transpose instead of two calls ran
-slower (2.53x against 2.38x in one comparison) and compiled longer (31.7 s against 25.9 s).
+forward pass is one marked call, the step's linearisation (of the inputs the caller
+differentiates only: linearised in every parameter of the brace, the gradient ran 1.3x the
+per-kernel gradient's time), whose residuals (~32 kB per NPIC step) it keeps, and whose
+backward pass is one marked call, their transpose (of the non-zero cotangents only). A
+rollout whose residuals would exceed KEEP_LINEARISATION_BYTES (256 MiB, ~8,000 NPIC steps)
+keeps the steps' arguments instead and recomputes each linearisation in the backward pass
+(a third call). Each call is a `one_kernel_unless_batched`, so a batch that was not in sight
+(a `jax.jacrev`, a `jax.vmap` of a jit traced alone) runs them per kernel and needs no
+options. A `jax.vmap` in sight keeps the per-kernel program, bit for bit, so that the
+batched jobs' results do not move. Measured on 2 cores (2026-12-22, the NPIC loss wrt K1-K3,
+2,000 steps, compiled in one process and run alternately with the per-kernel forward
+rollout, 9 rounds each, host load ~1; medians as multiples of that forward): in one process
+the per-kernel gradient 3.47x (2.83-4.73), `one_kernel=True` 2.48x, the linearisations
+recomputed 2.83x and kept 2.69x (1.85-2.99); in a second, `one_kernel=True` 2.51x
+(2.08-2.70), recomputed 2.91x (2.33-3.17), kept 2.55x (1.90-2.87). Compile 14.0 s kept,
+20.1 s recomputed, 16.0 s `one_kernel=True`, 19.5 s per kernel; XLA temporaries 64.5, 5.5,
+13.6 and 13.6 MiB; the gradients within 9.2e-14 of the per-kernel one. Tried and not kept:
+the linearisation under `jax.checkpoint` saving the solves' factors, its remainder
+recomputed with the transpose (2.74x, compile 21.5 s); the recomputation and the transpose
+in one call instead of two (2.53x against 2.38x in one comparison, compile 31.7 s against
+25.9 s).
 A marked call's arguments are passed as one flat vector per argument and dtype
 (`_one_kernel_call_of_read`): with a parameter per leaf, XLA's simplifications inside the
 transpose's call left a residual parameter unread (its reader, a select, simplified away)
@@ -307,72 +315,117 @@ def one_kernel_adjoints(enabled: bool = True):
     return _one_kernel_adjoints_setting(enabled)
 
 
-def one_kernel_checkpoint(fn, *args):
-    """fn(*args) as one XLA CPU function; in reverse mode, checkpointed: the forward pass
-    keeps only args, and the backward pass recomputes fn's linearisation (one function,
-    whose residuals it packs into a few vectors) and runs its transpose (a second). Only the
-    inputs that the caller differentiates are linearised, and only the outputs whose
-    cotangents are not zero are transposed. Batched (`jax.vmap`, `jax.jacrev`, a `jax.vmap`
-    of a jit around it), each runs per kernel (`one_kernel_unless_batched`). A
-    `jax.custom_vjp`: forward mode through it raises. fn may close over tracers (a
-    gradient's parameters): they are its arguments here, passed apart from args (in a scan,
-    they do not change from step to step)."""
+# The most bytes that a `one_kernel_checkpoint` keeps of its linearisations (all its calls,
+# e.g. every step of a rollout) instead of recomputing them in the backward pass: the NPIC
+# step's is ~32 kB, so rollouts of up to ~8,000 steps keep theirs.
+KEEP_LINEARISATION_BYTES = 256 * 2**20
+
+
+def one_kernel_checkpoint(fn, *args, calls: int = 1):
+    """fn(*args) as one XLA CPU function, differentiated in reverse mode as one XLA CPU
+    function per pass: the forward pass computes fn's linearisation (one function, its
+    residuals packed into a few vectors) and the backward pass runs its transpose (a
+    second). Where the residuals of `calls` such calls (the steps of a scan) would exceed
+    KEEP_LINEARISATION_BYTES, it is checkpointed instead: the forward pass computes fn alone
+    and keeps its arguments, and the backward pass recomputes the linearisation (a third
+    function). Only the inputs that the caller differentiates are linearised, and only the
+    outputs whose cotangents are not zero are transposed. Batched (`jax.vmap`,
+    `jax.jacrev`, a `jax.vmap` of a jit around it), each runs per kernel
+    (`one_kernel_unless_batched`). A `jax.custom_vjp`: forward mode through it raises. fn
+    may close over tracers (a gradient's parameters): they are its arguments here, passed
+    apart from args (in a scan they do not change from step to step, and XLA packs them
+    once, outside the loop)."""
     closed, hoisted = jax.closure_convert(fn, *args)
     leaves, tree = jax.tree.flatten((*args, *hoisted))
     n_args = len(jax.tree.leaves(args))
-    perturbed_of, residual_layout = [], []  # set when fwd and the linearisation are traced
+    residual_layouts = {}  # per differentiated pattern: set when the linearisation is traced
 
-    def flat(*xs):
-        return closed(*tree.unflatten(xs))
+    def evaluated(own, fixed):  # the step's own leaves (args) and the fixed ones (hoisted)
+        return closed(*tree.unflatten([*own, *fixed]))
 
-    def by_role(xs, perturbed):  # (step-varying, invariant) x (differentiated, not)
-        roles = [(i < n_args, p) for i, p in enumerate(perturbed)]
-        return [[x for x, r in zip(xs, roles) if r == role]
-                for role in ((True, True), (False, True), (True, False), (False, False))]
+    def roles(differentiated):  # per leaf: (the step's own, differentiated)
+        return [(i < n_args, d) for i, d in enumerate(differentiated)]
 
-    def merged(groups, perturbed):
-        given = [iter(g) for g in groups]
-        order = {(True, True): 0, (False, True): 1, (True, False): 2, (False, False): 3}
-        return [next(given[order[(i < n_args, p)]]) for i, p in enumerate(perturbed)]
+    def linearized(differentiated):
+        """groups (`_ROLES`) -> (fn's outputs, the residual vectors of its linearisation)."""
+        def linearize(*groups):
+            n_own = len(groups[0])
+
+            def of_differentiated(*xs):
+                given = {role: iter(g) for role, g in zip(_ROLES, (xs[:n_own], xs[n_own:], *groups[2:]))}
+                return evaluated(*_split([next(given[r]) for r in roles(differentiated)], n_args))
+
+            out, pullback = jax.vjp(of_differentiated, *groups[0], *groups[1])
+            pullback_leaves, pullback_tree = jax.tree.flatten(pullback)
+            vectors, layout = _packed(pullback_leaves)
+            residual_layouts[differentiated] = (pullback_tree, layout)
+            return out, vectors
+        return linearize
 
     @jax.custom_vjp
     def call(*xs):
-        return one_kernel_unless_batched(lambda step, fixed: flat(*step, *fixed), xs[:n_args], xs[n_args:])
+        return one_kernel_unless_batched(evaluated, xs[:n_args], xs[n_args:])
 
     def fwd(*xs):
-        values = [x.value for x in xs]
-        perturbed_of[:] = [x.perturbed for x in xs]
-        out = one_kernel_unless_batched(lambda step, fixed: flat(*step, *fixed), values[:n_args], values[n_args:])
-        return out, values
+        values, differentiated = [x.value for x in xs], tuple(x.perturbed for x in xs)
+        groups = _grouped(values, roles(differentiated))
+        kept = jax.eval_shape(linearized(differentiated), *groups)[1]
+        if calls * sum(v.size * v.dtype.itemsize for v in kept) <= KEEP_LINEARISATION_BYTES:
+            out, vectors = one_kernel_unless_batched(linearized(differentiated), *groups)
+            return out, (vectors, _Static((differentiated, True)))
+        out = one_kernel_unless_batched(evaluated, values[:n_args], values[n_args:])
+        return out, (values, _Static((differentiated, False)))
 
-    def bwd(values, ct):
-        perturbed = list(perturbed_of)
+    def bwd(residuals, ct):
+        saved, (differentiated, kept) = residuals[0], residuals[1].value
+        if kept:
+            vectors = saved
+        else:  # recomputed from the arguments
+            vectors = one_kernel_unless_batched(lambda *g: linearized(differentiated)(*g)[1],
+                                                *_grouped(saved, roles(differentiated)))
         ct_leaves, ct_tree = jax.tree.flatten(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
         live = [not isinstance(c, SymbolicZero) and jnp.result_type(c) != jax.dtypes.float0 for c in ct_leaves]
 
-        def linearized(*groups):
-            def of_varying(*varying):
-                split = [list(varying[:len(groups[0])]), list(varying[len(groups[0]):]), groups[2], groups[3]]
-                return flat(*merged(split, perturbed))
-            pullback = jax.vjp(of_varying, *groups[0], *groups[1])[1]
-            res, res_tree = jax.tree.flatten(pullback)
-            vectors, layout = _packed(res)
-            residual_layout[:] = [res_tree, layout]
-            return vectors
-
         def transposed(vectors, live_cts):
-            res_tree, layout = residual_layout
-            pullback = res_tree.unflatten(_unpacked(vectors, layout))
+            pullback_tree, layout = residual_layouts[differentiated]
+            pullback = pullback_tree.unflatten(_unpacked(vectors, layout))
             given = iter(live_cts)
-            full = [next(given) if l else _zero_cotangent(c) for c, l in zip(ct_leaves, live)]
-            return pullback(ct_tree.unflatten(full))
+            return pullback(ct_tree.unflatten([next(given) if l else _zero_cotangent(c)
+                                               for c, l in zip(ct_leaves, live)]))
 
-        vectors = one_kernel_unless_batched(linearized, *by_role(values, perturbed))
         cts = iter(one_kernel_unless_batched(transposed, vectors, [c for c, l in zip(ct_leaves, live) if l]))
-        return tuple(next(cts) if p else None for p in perturbed)
+        return tuple(next(cts) if d else None for d in differentiated)
 
     call.defvjp(fwd, bwd, symbolic_zeros=True)
     return call(*leaves)
+
+
+def _grouped(xs, roles):
+    """xs in the groups of `_ROLES` (each a list)."""
+    return [[x for x, r in zip(xs, roles) if r == role] for role in _ROLES]
+
+
+# the leaves of a `one_kernel_checkpoint` by role: (the step's own, differentiated), in the
+# order its linearisation takes them (each group a vector per dtype of its own)
+_ROLES = ((True, True), (False, True), (True, False), (False, False))
+
+
+def _split(xs, n):
+    return xs[:n], xs[n:]
+
+
+@jax.tree_util.register_static
+class _Static:
+    """A residual's static part (the differentiated leaves' pattern): no array, kept as is."""
+
+    def __init__(self, value):
+        self.value = value
+
+    def __eq__(self, other):
+        return isinstance(other, _Static) and self.value == other.value
+
+    def __hash__(self):
+        return hash(self.value)
 
 
 def _zero_cotangent(c):

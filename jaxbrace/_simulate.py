@@ -115,8 +115,9 @@ class Scenario(NamedTuple):
     # through it raises a TypeError: use remat=False for jvp / jacfwd). Per kernel (a batch, or
     # $JAXBRACE_ROLLOUT_PRESET=fast_compile): jax.checkpoint keeping the carry and the two
     # linear solves' results and factors per step (~4 kB); a single gradient (`simulate`):
-    # the step and, in the backward pass, its linearisation and its transpose each one XLA
-    # CPU function, keeping the carry (`_one_kernel.one_kernel_checkpoint`)
+    # the step's linearisation and, in the backward pass, its transpose one XLA CPU function
+    # each, keeping the linearisation (~32 kB per step) up to 256 MiB, or else the carry,
+    # recomputing it (`_one_kernel.one_kernel_checkpoint`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
     adjoint: str = "per_kernel"  # one of ADJOINTS, with remat: "per_kernel", the brace's adjoint as
     # its ~200 kernels and its values recomputed in the backward step; "one_kernel", the adjoint
@@ -343,7 +344,7 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False,
 
     def step(carry, k_noise):
         if checkpoint_one_kernel:  # one function each: the step; its linearisation; its transpose
-            return one_kernel_checkpoint(period_step, carry, k_noise)
+            return one_kernel_checkpoint(period_step, carry, k_noise, calls=scenario.n_steps)
         if one_kernel and (scenario.remat or in_batch_minor):  # the step as one function,
             # differentiated as one too (checkpointed); jb.vmap_minor evaluates it itself
             return one_kernel_call(period_step, carry, k_noise)
@@ -443,9 +444,9 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
     traces itself (a batch of 100 patients in ~0.6x the time), off inside another
     transformation but for a checkpointed gradient (`Scenario.remat`) with no `jax.vmap` in
-    sight: its steps, and in its backward pass their linearisations and transposes, are one
-    XLA CPU function each (`_one_kernel.one_kernel_checkpoint`; 0.78x the per-kernel
-    gradient's time in the bench's NPIC case, 2026-12-22), and run per kernel if batched
+    sight: its steps' linearisations, and in its backward pass their transposes, are one XLA
+    CPU function each (`_one_kernel.one_kernel_checkpoint`; 0.78x the per-kernel gradient's
+    time in the bench's NPIC case, 2026-12-22), and run per kernel if batched
     after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed.
     False: per kernel, also there (a batch's checkpointed gradient is that program, bit for
     bit). True also inside your own jit: a checkpointed gradient of one rollout

@@ -36,7 +36,10 @@ def _loss(scale, x0, marked):
 
 
 @needs_one_kernel
-def test_its_gradient_is_the_plain_gradient_and_batches_per_kernel():
+@pytest.mark.parametrize("kept", [True, False])  # the linearisation kept, or recomputed (checkpointed)
+def test_its_gradient_is_the_plain_gradient_and_batches_per_kernel(kept, monkeypatch):
+    if not kept:
+        monkeypatch.setattr(_one_kernel, "KEEP_LINEARISATION_BYTES", 0)
     x0, scale = jnp.linspace(0.1, 0.9, 6), jnp.asarray(1.3)
     grad = jax.grad(_loss, argnums=(0, 1))
     want = grad(scale, x0, False)
@@ -97,14 +100,18 @@ def _npic_gradient_marked(n_steps, one_kernel=None, batched=False):
 @needs_one_kernel
 def test_a_single_checkpointed_gradient_is_one_kernel_per_pass(monkeypatch):
     # only traced here (compiling a gradient takes ~20 s); the values: the slow test below
-    assert _npic_gradient_marked(11) == 3  # the step; in the backward scan its linearisation, its transpose
+    assert _npic_gradient_marked(11) == 2  # the step's linearisation; in the backward scan its transpose
     assert _npic_gradient_marked(12, one_kernel=False) == 0  # asked per kernel
     assert _npic_gradient_marked(13, batched=True) == 0  # a jax.vmap in sight: per kernel
+    # linearisations too large to keep (a new horizon: a traced rollout is cached by its
+    # scenario): the step; in the backward scan its linearisation, recomputed, and its transpose
+    monkeypatch.setattr(_one_kernel, "KEEP_LINEARISATION_BYTES", 0)
+    assert _npic_gradient_marked(15) == 3
     monkeypatch.setattr(_simulate, "rollout_one_kernel", lambda: False)  # $JAXBRACE_ROLLOUT_PRESET=fast_compile
     assert _npic_gradient_marked(14) == 0
 
 
-@pytest.mark.slow  # five gradient compiles (~2.5 min on 2 cores)
+@pytest.mark.slow  # eight gradient compiles (~4 min on 2 cores)
 @needs_one_kernel
 def test_the_one_kernel_checkpoint_gives_the_per_kernel_derivatives():
     base, params, scenario = benchmark_case()
@@ -121,7 +128,20 @@ def test_the_one_kernel_checkpoint_gives_the_per_kernel_derivatives():
         jacobian = jax.jit(jax.jacrev(lambda g: jnp.stack([loss(g), loss(g) ** 2])))(gains)
         return single, jacobian, jax.vmap(grad, in_axes=(None, 0))(gains, torsos)
 
-    got, want = derivatives(None), derivatives(False)
+    want = derivatives(False)
     assert np.all(np.asarray(want[0]) != 0.0)
-    for a, b in zip(got, want):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    for got in (derivatives(None), _recomputed(derivatives)):
+        for a, b in zip(got, want):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+
+
+def _recomputed(derivatives):
+    """derivatives(None) with the linearisations recomputed in the backward pass."""
+    before = _one_kernel.KEEP_LINEARISATION_BYTES
+    _one_kernel.KEEP_LINEARISATION_BYTES = 0
+    jax.clear_caches()  # the rollout traced with the linearisations kept is cached by its scenario
+    try:
+        return derivatives(None)
+    finally:
+        _one_kernel.KEEP_LINEARISATION_BYTES = before
+        jax.clear_caches()

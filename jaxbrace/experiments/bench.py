@@ -868,9 +868,11 @@ def _backward_sentence(res) -> str:
     ops = modes["reverse, checkpointed"].get("longest_loop_body_ops", {}).get("total", float("nan"))
     return ("checkpointed: the default for a single gradient (`jb.simulate` traced in `jax.grad`, no "
             "`jax.vmap` in sight; `jaxbrace._one_kernel.one_kernel_checkpoint`) runs each step of the "
-            "forward pass as one XLA CPU function and each step of the backward pass as two, the step's "
-            "linearisation (of the differentiated inputs only) and its transpose (of the non-zero "
-            f"cotangents only): {ops:.1f} XLA operations per backward step. A batch of gradients (a "
+            "forward pass as one XLA CPU function, the step's linearisation (of the differentiated "
+            "inputs only), whose residuals it keeps (~32 kB per step, up to 256 MiB; a longer rollout "
+            "recomputes them in the backward pass), and each step of the backward pass as one, their "
+            f"transpose (of the non-zero cotangents only): {ops:.1f} XLA operations per backward step. "
+            "A batch of gradients (a "
             "`jax.vmap` in sight), `one_kernel=False` or `JAXBRACE_ROLLOUT_PRESET=fast_compile` get the "
             "per-kernel program, the recomputed forward step and its transpose, "
             f"{_backward_ops_sentence(res, PER_KERNEL_GRADIENT)}")
