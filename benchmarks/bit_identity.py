@@ -7,7 +7,9 @@ Prints the first 12 hex digits of the sha256 of, on the bench's NPIC case (1000 
   roll   every record of one rollout inside a jit (XLA's default pipeline);
   alone  the same of `jb.simulate` called on arrays (the rollout's own program, the command
          line's: one kernel per step unless $JAXBRACE_ROLLOUT_PRESET says otherwise);
-  grad   the checkpointed reverse-mode gradient of the tuning loss wrt K1-K3 (`Scenario.remat`);
+  grad   the checkpointed reverse-mode gradient of the tuning loss wrt K1-K3 (`Scenario.remat`;
+         since 2026-12-22 one XLA CPU function per pass, `_one_kernel.one_kernel_checkpoint`);
+  gradpk the same per kernel (`one_kernel=False`: a batch's program; `grad` until 2026-12-22);
   vmap   the position MPE of 8 patients through `jax.vmap`;
   minor  the same through `jb.vmap_minor`;
   vgrad  the gradient of each of the 8 patients' loss, vmapped;
@@ -23,7 +25,8 @@ position MPEs of the batch moved by ~5e-16 relative; with XLA_FLAGS=--xla_cpu_ma
 taken on one machine: run this on a git worktree of the base commit beside the change.
 Since the one-kernel step became the default of `jb.simulate` on arrays and of `jb.vmap_minor`
 (2026-12-21, eighth session), that AVX-512 host gives alone 63e9ab69a79f and minor
-54042facac19, the other four as before.
+54042facac19, the other four as before. Since a single checkpointed gradient is one-kernel
+per pass (2026-12-22), grad is c1e9b55088a7 there and gradpk ed9013794768 (the grad of before).
 """
 
 import hashlib

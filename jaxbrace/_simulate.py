@@ -343,7 +343,7 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False,
         return (new_rest, new.status), record
 
     def step(carry, k_noise):
-        if checkpoint_one_kernel:  # one function each: the step; its linearisation; its transpose
+        if checkpoint_one_kernel:  # one function per pass: the step (its linearisation), its transpose
             return one_kernel_checkpoint(period_step, carry, k_noise, calls=scenario.n_steps)
         if one_kernel and (scenario.remat or in_batch_minor):  # the step as one function,
             # differentiated as one too (checkpointed); jb.vmap_minor evaluates it itself
