@@ -99,9 +99,9 @@ def _npic_gradient_marked(n_steps, one_kernel=None, batched=False):
 
 @needs_one_kernel
 def test_a_single_checkpointed_gradient_is_one_kernel_per_pass(monkeypatch):
-    # only traced here (compiling a gradient takes ~20 s); the values: the slow test below
+    # only traced here (compiling a gradient takes ~20 s); the values, and one_kernel=False's
+    # per-kernel program: the slow test below
     assert _npic_gradient_marked(11) == 2  # the step's linearisation; in the backward scan its transpose
-    assert _npic_gradient_marked(12, one_kernel=False) == 0  # asked per kernel
     assert _npic_gradient_marked(13, batched=True) == 0  # a jax.vmap in sight: per kernel
     # linearisations too large to keep (a new horizon: a traced rollout is cached by its
     # scenario): the step; in the backward scan its linearisation, recomputed, and its transpose
