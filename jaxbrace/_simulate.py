@@ -119,11 +119,13 @@ class Scenario(NamedTuple):
     # each, keeping the linearisation (~32 kB per step) up to 256 MiB, or else the carry,
     # recomputing it (`_one_kernel.one_kernel_checkpoint`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
-    adjoint: str = "per_kernel"  # one of ADJOINTS, with remat: "per_kernel", the brace's adjoint as
-    # its ~200 kernels and its values recomputed in the backward step; "one_kernel", the adjoint
-    # as one XLA CPU function and the values kept (~9.5 kB per step with the solves' ~4 kB): a
-    # single gradient in 0.9-1.02x the time but ~5-8 s more compile; batched by jax.vmap, 1.12x
-    # the time (2026-12-21, `_one_kernel`)
+    adjoint: str = "per_kernel"  # one of ADJOINTS, for the per-kernel checkpointed step only (a
+    # batch's, or one_kernel=False's; a single gradient's default is `one_kernel_checkpoint`,
+    # which ignores it): "per_kernel", the brace's adjoint as its ~200 kernels and its values
+    # recomputed in the backward step; "one_kernel", the adjoint as one XLA CPU function and
+    # the values kept (~9.5 kB per step with the solves' ~4 kB): a single gradient in
+    # 0.9-1.02x the time but ~5-8 s more compile; batched by jax.vmap, 1.12x the time
+    # (2026-12-21, `_one_kernel`)
 
 
 class GuardState(NamedTuple):
