@@ -333,7 +333,9 @@ def one_kernel_checkpoint(fn, *args, calls: int = 1):
     `jax.jacrev`, a `jax.vmap` of a jit around it), each runs per kernel
     (`one_kernel_unless_batched`), and the linearisations are kept (or not) as decided
     for one call, so a batch of B keeps B times the bytes. A `jax.custom_vjp`: forward mode
-    through it raises. fn
+    through it raises, and so does a second reverse-mode derivative ("Linearization failed
+    to produce known values": its marked calls have no derivative; `jb.simulate(...,
+    one_kernel=False)` gives the per-kernel step). fn
     may close over tracers (a gradient's parameters): they are its arguments here, passed
     apart from args (in a scan they do not change from step to step, and XLA packs them
     once, outside the loop)."""
