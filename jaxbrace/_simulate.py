@@ -449,9 +449,10 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     sight: its steps' linearisations, and in its backward pass their transposes, are one XLA
     CPU function each (`_one_kernel.one_kernel_checkpoint`; 0.78x the per-kernel gradient's
     time in the bench's NPIC case, 2026-12-22), and run per kernel if batched
-    after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed.
-    False: per kernel, also there (a batch's checkpointed gradient is that program, bit for
-    bit). True also inside your own jit: a checkpointed gradient of one rollout
+    after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed;
+    a second reverse-mode derivative through it raises JAX's "Linearization failed to
+    produce known values". False: per kernel, also there (a batch's checkpointed gradient
+    is that program, bit for bit; it also takes second derivatives). True also inside your own jit: a checkpointed gradient of one rollout
     through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap`, `jax.jacrev` or
     `jb.vmap_minor` of it compiles only with
     `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit. A rollout
