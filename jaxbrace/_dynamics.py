@@ -31,7 +31,7 @@ from ._kinematics import leg_geometry, ring_poses
 from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import contraction_tangents_on, cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
-from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched
+from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched, zero_cotangent
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -508,9 +508,8 @@ def _brace_terms_reverse_fwd(brace, q, qd):
 
 def _instantiated(cotangents):
     """Cotangents with each symbolic zero (an output nothing depends on) as an array of zeros."""
-    return jax.tree.map(
-        lambda c: jnp.zeros(c.shape, c.dtype) if isinstance(c, jax.custom_derivatives.SymbolicZero) else c,
-        cotangents, is_leaf=lambda c: isinstance(c, jax.custom_derivatives.SymbolicZero))
+    symbolic = lambda c: isinstance(c, jax.custom_derivatives.SymbolicZero)  # noqa: E731
+    return jax.tree.map(lambda c: zero_cotangent(c) if symbolic(c) else c, cotangents, is_leaf=symbolic)
 
 
 def _is_primal(leaf):

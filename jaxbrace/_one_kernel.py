@@ -357,7 +357,8 @@ def one_kernel_checkpoint(fn, *args, calls: int = 1):
 
             def of_differentiated(*xs):
                 given = {role: iter(g) for role, g in zip(_ROLES, (xs[:n_own], xs[n_own:], *groups[2:]))}
-                return evaluated(*_split([next(given[r]) for r in roles(differentiated)], n_args))
+                merged = [next(given[r]) for r in roles(differentiated)]
+                return evaluated(merged[:n_args], merged[n_args:])
 
             out, pullback = jax.vjp(of_differentiated, *groups[0], *groups[1])
             pullback_leaves, pullback_tree = jax.tree.flatten(pullback)
@@ -394,7 +395,7 @@ def one_kernel_checkpoint(fn, *args, calls: int = 1):
             pullback_tree, layout = residual_layouts[differentiated]
             pullback = pullback_tree.unflatten(_unpacked(vectors, layout))
             given = iter(live_cts)
-            return pullback(ct_tree.unflatten([next(given) if l else _zero_cotangent(c)
+            return pullback(ct_tree.unflatten([next(given) if l else zero_cotangent(c)
                                                for c, l in zip(ct_leaves, live)]))
 
         cts = iter(one_kernel_unless_batched(transposed, vectors, [c for c, l in zip(ct_leaves, live) if l]))
@@ -414,10 +415,6 @@ def _grouped(xs, roles):
 _ROLES = ((True, True), (False, True), (True, False), (False, False))
 
 
-def _split(xs, n):
-    return xs[:n], xs[n:]
-
-
 @jax.tree_util.register_static
 class _Static:
     """A residual's static part (the differentiated leaves' pattern): no array, kept as is."""
@@ -432,8 +429,9 @@ class _Static:
         return hash(self.value)
 
 
-def _zero_cotangent(c):
-    """The zero cotangent of an output whose cotangent is c (a SymbolicZero or float0)."""
+def zero_cotangent(c):
+    """The zero cotangent, as an array, of an output whose cotangent is c (a custom_vjp's
+    SymbolicZero, or float0 zeros of an integer output)."""
     aval = c.aval if isinstance(c, SymbolicZero) else jax.typeof(c)
     if aval.dtype == jax.dtypes.float0 or not jnp.issubdtype(aval.dtype, jnp.inexact):
         return np.zeros(aval.shape, jax.dtypes.float0)

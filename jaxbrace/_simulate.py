@@ -462,10 +462,10 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(params))
     checkpoint_one_kernel = False
     if one_kernel is None:  # on arrays, and traced by jb.vmap_minor itself: as the variable says
-        one_kernel = (not traced or traced_in_batch_minor(params)) and rollout_one_kernel()
+        preset = rollout_one_kernel()
+        one_kernel = (not traced or traced_in_batch_minor(params)) and preset
         # a checkpointed rollout traced for a gradient that no jax.vmap batches (in sight)
-        checkpoint_one_kernel = traced and scenario.remat and not one_kernel and rollout_one_kernel() \
-            and not batched_here()
+        checkpoint_one_kernel = traced and scenario.remat and not one_kernel and preset and not batched_here()
     if not traced:  # a program of its own, with the rollout's compiler options
         traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
     elif one_kernel:  # traced into the caller's program
