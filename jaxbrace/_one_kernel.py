@@ -129,11 +129,13 @@ try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0
     from jax._src.interpreters.partial_eval import DynamicJaxprTracer
 except ImportError:  # another jax: no rollout traced by vmap_minor takes the one-kernel step
     DynamicJaxprTracer = None
-try:  # the trace being built now and jax.vmap's trace, as jax 0.10 names them
+try:  # the trace being built now, jax.vmap's, jax.jvp's and jax.grad's, as jax 0.10 names them
     from jax._src.core import trace_ctx as _trace_ctx
+    from jax._src.interpreters.ad import JVPTrace as _JVPTrace
+    from jax._src.interpreters.ad import LinearizeTrace as _LinearizeTrace
     from jax._src.interpreters.batching import BatchTrace as _BatchTrace
 except ImportError:  # another jax: every rollout counts as batched (`batched_here`)
-    _trace_ctx = _BatchTrace = None
+    _trace_ctx = _BatchTrace = _JVPTrace = _LinearizeTrace = None
 
 # the attribute names of XLA CPU's call thunk path, as jaxlib 0.10 reads them
 _OUT_OF_LINE = {"inlineable": "false", "xla_cpu_small_call": "true"}
@@ -210,18 +212,38 @@ def traced_in_batch_minor(tree) -> bool:
 
 
 
+def _traces_in_sight() -> list:
+    """The traces around what is traced now, innermost first (the trace being built and the
+    `parent_trace` chain it stands on)."""
+    traces, trace = [], _trace_ctx.trace
+    while trace is not None:
+        traces.append(trace)
+        trace = getattr(trace, "parent_trace", None)
+    return traces
+
+
 def batched_here() -> bool:
     """Whether what is traced now is batched in sight: inside a `jax.vmap` (one of the traces
     around it) or `jb.vmap_minor`'s trace. A jit traced under a vmap counts (its trace
     stands on the vmap's); a jit traced alone and then vmapped (from JAX's cache) does not."""
     if _BATCH_MINOR[0] or _trace_ctx is None:
         return True
-    trace = _trace_ctx.trace
-    while trace is not None:
-        if isinstance(trace, _BatchTrace):
-            return True
-        trace = getattr(trace, "parent_trace", None)
-    return False
+    return any(isinstance(trace, _BatchTrace) for trace in _traces_in_sight())
+
+
+def one_reverse_pass_here() -> bool:
+    """Whether what is traced now is, in sight, at most one reverse-mode derivative and nothing
+    that `one_kernel_checkpoint` cannot take: not batched (`batched_here`), no forward mode
+    (`jax.jvp`, and so a Hessian-vector product `jax.jvp(jax.grad(f))`: a custom_vjp has no
+    forward-mode rule) and no second linearisation (`jax.grad(jax.grad(f))`: its marked calls
+    have no derivative). `jax.grad`, `jax.vjp`, `jax.value_and_grad` and `jax.linearize` all
+    linearise the same way, so a `jax.linearize` whose linear map is then evaluated counts as
+    one reverse pass (and raises), as does a transformation of a jit traced alone first."""
+    if batched_here():
+        return False
+    traces = _traces_in_sight()
+    return (not any(isinstance(trace, _JVPTrace) for trace in traces)
+            and sum(isinstance(trace, _LinearizeTrace) for trace in traces) <= 1)
 
 
 def one_kernel_unless_batched(fn, *args):
@@ -334,8 +356,9 @@ def one_kernel_checkpoint(fn, *args, calls: int = 1):
     (`one_kernel_unless_batched`), and the linearisations are kept (or not) as decided
     for one call, so a batch of B keeps B times the bytes. A `jax.custom_vjp`: forward mode
     through it raises, and so does a second reverse-mode derivative ("Linearization failed
-    to produce known values": its marked calls have no derivative; `jb.simulate(...,
-    one_kernel=False)` gives the per-kernel step). fn
+    to produce known values": its marked calls have no derivative); `jb.simulate` takes the
+    per-kernel step where it sees either (`one_reverse_pass_here`), and `jb.simulate(...,
+    one_kernel=False)` gives it everywhere. fn
     may close over tracers (a gradient's parameters): they are its arguments here, passed
     apart from args (in a scan they do not change from step to step, and XLA packs them
     once, outside the loop)."""

@@ -55,8 +55,8 @@ from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_me
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import (batched_here, one_kernel_adjoints, one_kernel_call, one_kernel_checkpoint, one_kernel_forward,
-                          traced_in_batch_minor)
+from ._one_kernel import (one_kernel_adjoints, one_kernel_call, one_kernel_checkpoint, one_kernel_forward,
+                          one_reverse_pass_here, traced_in_batch_minor)
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
 from ._sensors import (SensorLayout, SensorNoise, SensorParams, SensorState, Signals, sense, sensor_init,
@@ -445,13 +445,17 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     $JAXBRACE_ROLLOUT_PRESET says (`jb.rollout_one_kernel`: on unless the variable says
     "fast_compile" or "default") for a call on arrays and for a call that `jb.vmap_minor`
     traces itself (a batch of 100 patients in ~0.6x the time), off inside another
-    transformation but for a checkpointed gradient (`Scenario.remat`) with no `jax.vmap` in
-    sight: its steps' linearisations, and in its backward pass their transposes, are one XLA
+    transformation but for a checkpointed gradient (`Scenario.remat`) with no `jax.vmap`, no
+    forward mode and no second linearisation in sight (`_one_kernel.one_reverse_pass_here`):
+    its steps' linearisations, and in its backward pass their transposes, are one XLA
     CPU function each (`_one_kernel.one_kernel_checkpoint`; 0.78x the per-kernel gradient's
     time in the bench's NPIC case, 2026-12-22), and run per kernel if batched
-    after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed;
-    a second reverse-mode derivative through it raises JAX's "Linearization failed to
-    produce known values". False: per kernel, also there (a batch's checkpointed gradient
+    after all (a `jax.jacrev`, a `jax.vmap` of your jit), with no compiler options needed.
+    A second derivative in sight (`jax.grad(jax.grad(f))`, the Hessian-vector product
+    `jax.jvp(jax.grad(f), ...)`, `jax.hessian`) takes the per-kernel program; one that is
+    not (a derivative of a jit of a gradient traced alone first) raises JAX's "Linearization
+    failed to produce known values", as `jax.linearize`'s linear map raises "can't apply
+    forward-mode autodiff": pass one_kernel=False there. False: per kernel, also there (a batch's checkpointed gradient
     is that program, bit for bit; it also takes second derivatives). True also inside your own jit: a checkpointed gradient of one rollout
     through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap`, `jax.jacrev` or
     `jb.vmap_minor` of it compiles only with
@@ -465,7 +469,7 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
         preset = rollout_one_kernel()
         one_kernel = (not traced or traced_in_batch_minor(params)) and preset
         # a checkpointed rollout traced for a gradient that no jax.vmap batches (in sight)
-        checkpoint_one_kernel = traced and scenario.remat and not one_kernel and preset and not batched_here()
+        checkpoint_one_kernel = traced and scenario.remat and not one_kernel and preset and one_reverse_pass_here()
     if not traced:  # a program of its own, with the rollout's compiler options
         traj = _simulate_trajectory_alone[bool(one_kernel)](params, scenario)
     elif one_kernel:  # traced into the caller's program

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jaxbrace import _one_kernel, _simulate
-from jaxbrace._one_kernel import batched_here, is_one_kernel_call, one_kernel_checkpoint
+from jaxbrace._one_kernel import batched_here, is_one_kernel_call, one_kernel_checkpoint, one_reverse_pass_here
 from jaxbrace.experiments.bench import benchmark_case, gain_loss, traced_equations
 
 MEASURED = bool(_simulate.rollout_compiler_options(one_kernel=True))  # a jaxlib the attributes were measured on
@@ -84,6 +84,25 @@ def test_batched_here_sees_a_vmap_around_what_is_traced():
     assert seen == [False, False, False, True, True, True]
 
 
+def test_one_reverse_pass_here_sees_forward_mode_and_second_derivatives():
+    seen = []
+
+    def probe(x):
+        seen.append(one_reverse_pass_here())
+        return jnp.sin(x)
+
+    x = jnp.ones(2)
+    jax.grad(lambda y: probe(y).sum())(x)
+    jax.jit(jax.value_and_grad(lambda y: probe(y).sum()))(x)
+    jax.vjp(probe, x)
+    jax.jvp(probe, (x,), (x,))
+    jax.grad(lambda y: jax.grad(lambda z: probe(z).sum())(y).sum())(x)
+    jax.jvp(jax.grad(lambda y: probe(y).sum()), (x,), (x,))  # a Hessian-vector product
+    jax.hessian(lambda y: probe(y).sum())(x)
+    jax.vmap(jax.grad(lambda y: probe(y).sum()))(x)
+    assert seen == [True, True, True, False, False, False, False, False]
+
+
 def _npic_gradient_marked(n_steps, one_kernel=None, batched=False):
     """The number of marked calls in the traced NPIC checkpointed gradient (wrt K1-K3)."""
     base, params, scenario = benchmark_case()
@@ -109,6 +128,29 @@ def test_a_single_checkpointed_gradient_is_one_kernel_per_pass(monkeypatch):
     assert _npic_gradient_marked(15) == 3
     monkeypatch.setattr(_simulate, "rollout_one_kernel", lambda: False)  # $JAXBRACE_ROLLOUT_PRESET=fast_compile
     assert _npic_gradient_marked(14) == 0
+
+
+@pytest.mark.slow  # a second derivative through the rollout compiles for minutes
+@needs_one_kernel
+def test_second_derivatives_in_sight_take_the_per_kernel_program():
+    base, params, scenario = benchmark_case()
+    gains = jnp.stack([params.controller.k1, params.controller.k2, params.controller.k3])
+    sc = scenario._replace(n_steps=4, remat=True)
+
+    def loss(one_kernel):
+        return lambda g: gain_loss(params, g, sc, one_kernel=one_kernel)
+
+    def second(g, fn):  # the gradient of the gradient's sum
+        return jax.grad(lambda h: jax.grad(fn)(h).sum())(g)
+
+    assert traced_equations(jax.make_jaxpr(lambda g: second(g, loss(None)))(gains).jaxpr,
+                            is_one_kernel_call) == 0
+    tangent = jnp.ones_like(gains)
+    got = jax.jit(lambda g: jax.jvp(jax.grad(loss(None)), (g,), (tangent,)))(gains)
+    want = jax.jit(lambda g: jax.jvp(jax.grad(loss(False)), (g,), (tangent,)))(gains)
+    for a, b in zip(got, want):  # the same program: bit for bit
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert np.all(np.asarray(got[1]) != 0.0)
 
 
 @pytest.mark.slow  # eight gradient compiles (~4 min on 2 cores)
