@@ -31,7 +31,7 @@ from ._kinematics import leg_geometry, ring_poses
 from ._layout_hints import reread
 from ._dynamics_adjoint import brace_terms_cotangents
 from ._linalg import contraction_tangents_on, cross_unrolled, mm, mv, outer, reverse_mode_variant, with_cotangents
-from ._one_kernel import one_kernel_adjoints_on, one_kernel_unless_batched, zero_cotangent
+from ._one_kernel import zero_cotangent
 from ._rotation import left_jacobian, rotation_matrix, skew
 from ._types import Brace
 
@@ -339,12 +339,9 @@ def brace_terms(brace: Brace, q, qd) -> BraceTerms:
     Inside `contraction_tangents()` (reverse mode), traced with its adjoint written out
     (`_dynamics_adjoint.brace_terms_cotangents`, a `jax.custom_vjp`: the same operations,
     rounded alike but for XLA's fusion (~1e-16); forward mode through it raises) instead of
-    JAX's transposes of its stacks and slices; within `_one_kernel.one_kernel_adjoints()` too
-    (a checkpointed per-kernel rollout step with `Scenario.adjoint="one_kernel"`), that adjoint
-    recomputes the intermediates and runs as one XLA CPU function, and the values are named
-    `BRACE_TERMS` for the step's checkpoint policy to keep.
+    JAX's transposes of its stacks and slices.
     """
-    return _brace_terms_variant(brace, q, qd)
+    return _brace_terms_reverse_or_plain(brace, q, qd)
 
 
 def _ring_kinematics(thetas, theta_dot):
@@ -536,50 +533,6 @@ def _with_brace_cotangent(brace_perturbed, brace, q, qd, cotangents, q_bar, qd_b
 
 
 _brace_terms_reverse.defvjp(_brace_terms_reverse_fwd, _brace_terms_reverse_bwd, symbolic_zeros=True)
-
-
-# The same adjoint as one XLA CPU function that recomputes the forward pass's intermediates
-# (`_one_kernel.one_kernel_adjoints`, Scenario.adjoint="one_kernel"): the forward pass keeps
-# only brace_terms' values, and the backward step runs brace_terms' forward pass and adjoint
-# in one function instead of ~200 kernels (the NPIC gradient's backward step: 316 -> 91 XLA
-# operations with the values kept).
-_brace_terms_one_kernel_adjoint = jax.custom_vjp(_brace_terms_values)
-
-
-def _brace_terms_one_kernel_adjoint_fwd(brace, q, qd):
-    brace, q, qd, brace_perturbed = _primal_values(brace, q, qd)
-    return _brace_terms_values(brace, q, qd), (brace, q, qd, brace_perturbed)
-
-
-def _brace_terms_one_kernel_adjoint_bwd(residuals, cotangents):
-    brace, q, qd, brace_perturbed = residuals
-    cotangents = _instantiated(cotangents)
-    q_bar, qd_bar = one_kernel_unless_batched(_recomputed_cotangents, brace, q, qd, cotangents)
-    return _with_brace_cotangent(brace_perturbed, brace, q, qd, cotangents, q_bar, qd_bar)
-
-
-def _recomputed_cotangents(brace, q, qd, cotangents):
-    """(q_bar, qd_bar) of `brace_terms_cotangents`, its intermediates computed again."""
-    _, saved = _forward_with_intermediates(brace, q, qd)
-    return brace_terms_cotangents(brace, saved, cotangents, lambda inv_l: _leg_weights(brace, inv_l))
-
-
-_brace_terms_one_kernel_adjoint.defvjp(_brace_terms_one_kernel_adjoint_fwd, _brace_terms_one_kernel_adjoint_bwd,
-                                       symbolic_zeros=True)
-
-
-BRACE_TERMS = "brace_terms"  # checkpoint name of the values of a one-kernel-adjoint brace_terms
-
-
-def _brace_terms_variant(brace, q, qd):
-    if contraction_tangents_on() and one_kernel_adjoints_on():
-        # named, so that a checkpoint policy can keep the values: the backward step then
-        # needs no forward kernel of its own (with them recomputed: 130 XLA operations per
-        # backward step, kept: 91). Each array on its own: packed into one vector, the
-        # unpacking's transpose (a pad and add over the vector) cost more than three writes.
-        terms = _brace_terms_one_kernel_adjoint(brace, q, qd)
-        return jax.tree.map(lambda x: checkpoint_name(x, BRACE_TERMS), terms)
-    return _brace_terms_reverse_or_plain(brace, q, qd)
 
 
 _brace_terms_reverse_or_plain = reverse_mode_variant(_brace_terms_values, _brace_terms_reverse)

@@ -76,22 +76,13 @@ A marked call's arguments are passed as one flat vector per argument and dtype
 (`_one_kernel_call_of_read`): with a parameter per leaf, XLA's simplifications inside the
 transpose's call left a residual parameter unread (its reader, a select, simplified away)
 and the process aborted (below).
-A per-kernel checkpointed step can run the brace's written-out adjoint as one function
-(`Scenario.adjoint="one_kernel"`, opt-in: `one_kernel_unless_batched` within
-`one_kernel_adjoints()`, which `jb.simulate` sets for such a step when
-`jb.rollout_one_kernel()`): the call recomputes the brace's forward intermediates and runs
-the adjoint, and the step keeps the brace's values from the forward pass (`_dynamics`). When
-batched it is a `jax.custom_batching.custom_vmap` whose rule is the per-kernel adjoint, so
-neither `jax.jacrev` nor a `jax.vmap` of the caller's jit meets a batched marked call. The
-NPIC gradient's backward step goes from 316 to 91 XLA operations. Measured on 2 cores
-(2026-12-21, 2,000 steps, alternating in one process): 0.905x then 0.917x the time (the
-call; the kept values, 9 rounds each, host load ~1), but 1.02x (0.67-1.27x, 21 rounds) on a
-loaded host (load 1.2 with nothing of ours running), and 5-8 s more compile (25.8 against
-33.6 s in that run); a gradient that `jax.vmap` batches (16 patients x 300 steps) ran 1.12x
-(1.04-1.26x) as long. So it is not the default.
+Until 2026-12-22 a per-kernel checkpointed step could also run the brace's written-out
+adjoint as one function (`Scenario.adjoint="one_kernel"`, opt-in): 0.83-1.02x the time of a
+single gradient for 5-8 s more compile, 1.12x batched; with the one-kernel checkpoint the
+default of a single gradient it applied only where it was slower, and it was removed.
 Its abort, and a cause: XLA CPU (jaxlib 0.10.2) aborts the process ("All or none of the
 slices should have an explicit index") compiling a marked call one of whose parameters no
-instruction reads, as the adjoint's call had (a brace field); the kernel's buffer table
+instruction reads, as that adjoint's call had (a brace field); the kernel's buffer table
 lists only the slices its instructions read. `one_kernel_unless_batched` passes only the
 arguments its function reads. Whether the reverse-mode abort above had the same cause is
 not checked.
@@ -122,8 +113,6 @@ import jax
 import jax.numpy as jnp
 from jax.custom_derivatives import SymbolicZero
 from jax.experimental.xla_metadata import set_xla_metadata
-
-from ._linalg import trace_time_flag
 
 try:  # the tracer of a jaxpr being built (jb.vmap_minor's make_jaxpr), as jax 0.10 names it
     from jax._src.interpreters.partial_eval import DynamicJaxprTracer
@@ -323,18 +312,6 @@ def _read_inputs(jaxpr) -> list:
         if eqn.effects or any(v in live for v in eqn.outvars):
             live.update(v for v in eqn.invars if isinstance(v, Var))
     return [v in live for v in jaxpr.invars]
-
-
-_one_kernel_adjoints_setting, one_kernel_adjoints_on = trace_time_flag("one_kernel_adjoints")
-
-
-def one_kernel_adjoints(enabled: bool = True):
-    """Within this block (with `_linalg.contraction_tangents()`, in a step that is not itself
-    a one-kernel call), the brace's written-out adjoint is traced as a
-    `one_kernel_unless_batched` call that recomputes the brace's forward pass
-    (`_dynamics`); also a decorator, like `contraction_tangents()`.
-    `one_kernel_adjoints_on()`: whether it is in force."""
-    return _one_kernel_adjoints_setting(enabled)
 
 
 # The most bytes that a `one_kernel_checkpoint` keeps of its linearisations (all its calls,

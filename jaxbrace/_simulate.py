@@ -50,12 +50,11 @@ from ._control import (
     x_of,
 )
 from ._devices import rollout_compiler_options, rollout_one_kernel
-from ._dynamics import BRACE_TERMS
 from ._faults import FaultState, Faults, fault_init, faulty_actuators, faulty_measurement
 from ._kinematics import leg_lengths
 from ._linalg import SOLVE_FACTORS, contraction_tangents
 from ._metrics import compute_metrics
-from ._one_kernel import (one_kernel_adjoints, one_kernel_call, one_kernel_checkpoint, one_kernel_forward,
+from ._one_kernel import (one_kernel_call, one_kernel_checkpoint, one_kernel_forward,
                           one_reverse_pass_here, traced_in_batch_minor)
 from ._packing import packing_of
 from ._plants import PlantState, jax_plant_init, jax_plant_step
@@ -98,7 +97,6 @@ class SimParams(NamedTuple):
     faults: Faults | None = None  # injected sensor and actuator faults (`_faults`); None = none
 
 
-ADJOINTS = ("one_kernel", "per_kernel")  # Scenario.adjoint: the checkpointed step's brace adjoint
 
 
 class Scenario(NamedTuple):
@@ -119,13 +117,6 @@ class Scenario(NamedTuple):
     # each, keeping the linearisation (~32 kB per step) up to 256 MiB, or else the carry,
     # recomputing it (`_one_kernel.one_kernel_checkpoint`)
     sensors: SensorLayout = SensorLayout()  # latencies, exact pose and velocity
-    adjoint: str = "per_kernel"  # one of ADJOINTS, for the per-kernel checkpointed step only (a
-    # batch's, or one_kernel=False's; a single gradient's default is `one_kernel_checkpoint`,
-    # which ignores it): "per_kernel", the brace's adjoint as its ~200 kernels and its values
-    # recomputed in the backward step; "one_kernel", the adjoint as one XLA CPU function and
-    # the values kept (~9.5 kB per step with the solves' ~4 kB): a single gradient in
-    # 0.9-1.02x the time but ~5-8 s more compile; batched by jax.vmap, 1.12x the time
-    # (2026-12-21, `_one_kernel`)
 
 
 class GuardState(NamedTuple):
@@ -154,8 +145,6 @@ def _check_scenario(scenario: Scenario):
                          f"is not one of {ACCELERATION_SOURCES}")
     if not (scenario.n_steps > 0 and scenario.dt > 0):
         raise ValueError("scenario: n_steps and dt must be positive")
-    if scenario.adjoint not in ADJOINTS:
-        raise ValueError(f"scenario.adjoint: {scenario.adjoint!r} is not one of {ADJOINTS}")
     lat = scenario.sensors.latency
     if len(lat) != 3 or not all(isinstance(n, int) and n >= 0 for n in lat):
         raise ValueError(f"scenario.sensors.latency: expected 3 integers >= 0, got {lat!r}")
@@ -355,13 +344,10 @@ def _trajectory(params: SimParams, scenario: Scenario, one_kernel: bool = False,
         return period_step(carry, k_noise)
 
     if scenario.remat:  # for reverse mode: checkpointed, traced with compact transposes
-        per_kernel = not (one_kernel or checkpoint_one_kernel)
-        adjoint_as_one = scenario.adjoint == "one_kernel" and per_kernel and rollout_one_kernel()
-        step = one_kernel_adjoints(adjoint_as_one)(contraction_tangents()(step))
+        step = contraction_tangents()(step)
         if not checkpoint_one_kernel:  # the backward step reuses the saved factors of the
-            # solves instead of eliminating again; a per-kernel step that runs the brace's
-            # adjoint as one function keeps the brace's values too
-            step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS, BRACE_TERMS))
+            # solves instead of eliminating again
+            step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(SOLVE_FACTORS))
 
     def block(carry, ks):  # the sensors' draws of a block of periods in one call, then its steps
         noise = jax.vmap(lambda k: sensor_noise(scenario.sensors, params.seed, k))(ks)
