@@ -157,21 +157,38 @@ def _compile(jitted, *args, options=None):
     return compiled, time.perf_counter() - t
 
 
-def _emitters(make_jitted, arg, compiled, compile_s, n_per_call, pairs, fast_compile):
-    """The same program compiled with XLA's other CPU loop emitter than this process's (the
-    older one of `jb.use_fast_compile`, or the default; a fresh trace, so lower + compile as
-    the first compile) and both run alternately: {"default": {"compile_s"}, "older":
-    {"compile_s"}, "run_time_older_over_default": per-pair ratio summary}."""
+# the order in which `_emitters` compiles a program with each of XLA's CPU loop emitters: each
+# twice, ABBA, so that neither gains from its place (2026-12-22, the 2,000-step checkpointed
+# gradient: one lowering compiled older then default took 6.9 and 9.9 s; fresh lowerings in
+# this order 9.06, 7.61, 8.29 and 8.40 s)
+EMITTER_ORDER = ("older", "default", "default", "older")
+
+
+def _emitters(make_jitted, arg, compiled, n_per_call, pairs, fast_compile):
+    """XLA's two CPU loop emitters on one program: fresh lowerings of it compiled by XLA with
+    each (the default fusion emitters, and the older one of `jb.use_fast_compile`), in
+    EMITTER_ORDER, JAX's caches cleared before each lowering; XLA's compile alone is timed, so
+    that neither side pays for the process's first trace, which the program's own compile
+    time includes. The program with the emitter this process does not use then runs
+    alternately with `compiled`: {"default": {"xla_compile_s": median, "xla_compile_s_each"},
+    "older": {...}, "run_time_older_over_default": per-pair ratio summary}."""
     import jax
 
-    other, other_s = _compile(make_jitted(), arg, options={"xla_cpu_use_fusion_emitters": fast_compile})
+    seconds, programs = {"older": [], "default": []}, {}
+    for name in EMITTER_ORDER:
+        jax.clear_caches()  # a lowering of its own: no compile found in a cache
+        lowered = make_jitted().lower(arg)
+        t = time.perf_counter()
+        programs[name] = lowered.compile(compiler_options={"xla_cpu_use_fusion_emitters": name == "default"})
+        seconds[name].append(time.perf_counter() - t)
+    other = programs["default" if fast_compile else "older"]
     jax.block_until_ready(other(arg))
     older, default = (compiled, other) if fast_compile else (other, compiled)
     _, _, ratio = _paired(lambda: jax.block_until_ready(older(arg)), n_per_call,
                           lambda: jax.block_until_ready(default(arg)), n_per_call, pairs)
-    seconds = dict(older=compile_s, default=other_s) if fast_compile else dict(older=other_s, default=compile_s)
-    return dict(default=dict(compile_s=seconds["default"]), older=dict(compile_s=seconds["older"]),
-                run_time_older_over_default=ratio)
+    return {**{name: dict(xla_compile_s=float(np.median(each)), xla_compile_s_each=each)
+               for name, each in seconds.items()},
+            "run_time_older_over_default": ratio}
 
 
 def _opt_preset(make_jitted, arg, compiled, compile_s, n_per_call, pairs):
@@ -546,8 +563,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
                                   size["pairs"])
     res["single"]["paired_with_mujoco_euler"] = dict(us_per_step=ours, mujoco_us_per_step=theirs,
                                                      ratio=ratio)
-    res["single"]["emitters"] = _emitters(make_roll, params, compiled, compile_s, n1, size["pairs"],
-                                          fast_compile)
+    res["single"]["emitters"] = _emitters(make_roll, params, compiled, n1, size["pairs"], fast_compile)
     res["single"]["other_program"], other = _other_program(params, sc1, not one_kernel, mujoco_euler, nm,
                                                            size["pairs"])
     if not one_kernel or other is not None:  # the preset against XLA's default, on the per-kernel program
@@ -663,7 +679,7 @@ def run_bench(out_root="results", quick=False, devices=None, log=print) -> dict:
         log(f"gradient {name}: {ratio['median']:.2f} x forward, compile {comp_s:.1f} s")
         if name == "reverse, checkpointed":
             res["gradients"]["modes"][name]["emitters"] = _emitters(
-                make_checkpointed, gains0, c, comp_s, 1, size["grad_pairs"], fast_compile)
+                make_checkpointed, gains0, c, 1, size["grad_pairs"], fast_compile)
             checkpointed_gradient = g
         if name == ONE_KERNEL_GRADIENT:
             res["gradients"]["modes"][name].update(_one_kernel_gradient(
@@ -919,8 +935,15 @@ def _emitters_sentence(entry, what) -> str:
     r = e["run_time_older_over_default"]
     return (f"With XLA's older CPU loop emitter (`jb.use_fast_compile`, `JAXBRACE_FAST_COMPILE=on`; "
             f"the test suite uses it, the command line does not: its round-off differs, which "
-            f"the ill-conditioned results amplify, CHANGELOG 2026-12-18) {what} takes {e['older']['compile_s']:.2f} s to lower and compile against "
-            f"{e['default']['compile_s']:.2f} s with the default; " + _against_default(r, "its"))
+            f"the ill-conditioned results amplify, CHANGELOG 2026-12-18) XLA compiles {what} in "
+            f"{_seconds_each(e['older'])} against {_seconds_each(e['default'])} with the default "
+            "(XLA's compile alone of a fresh lowering, in the order older, default, default, older); "
+            + _against_default(r, "its"))
+
+
+def _seconds_each(entry) -> str:
+    """'a and b s' of an emitter's compile times (README)."""
+    return " and ".join(f"{t:.2f}" for t in entry["xla_compile_s_each"]) + " s"
 
 
 def _against_default(r, whose) -> str:
@@ -1115,11 +1138,20 @@ def _readme(res):
         f"{s.get('trace_and_lower_s', float('nan')):.2f} s; of the checkpointed gradient's "
         f"{_count(checkpointed.get('traced_equations'))}: "
         f"{checkpointed.get('trace_and_lower_s', float('nan')):.2f} s), "
-        "the rest is XLA's: its HLO passes (~1 s of the rollout's compile and ~5 s of the gradient's "
-        "on 2026-12-20, `TF_CPP_VMODULE=cpu_compiler=1`) and CPU code generation of each "
-        "kernel; XLA's older loop emitter takes a quarter to a third of it away "
-        "(below), and the command line's persistent compilation cache removes it from every "
-        "run after the first (see below).",
+        "the rest is XLA's, and most of that is LLVM compiling the one-kernel functions. "
+        "`perf record` of XLA's compile, per thread (2026-12-22, 2 cores; "
+        "`python benchmarks/compile_profile.py roll|grad`): the 10,000-step rollout's "
+        "one-kernel step is one LLVM function, whose thread spent 4.1 s (LLVM's IR passes 2.4 s, "
+        "machine code 1.2 s) of a 4.9 s XLA compile, the other thread 1.9 s, XLA's HLO passes "
+        "0.5 s; the 2,000-step checkpointed gradient's two functions (the linearisation and "
+        "its transpose) took 5.6 and 5.5 s on the two threads of an 8.3 s XLA compile, its HLO "
+        "passes 1.4 s. So on 2 cores the compile is bound by the CPU that LLVM spends on the "
+        "marked functions' code: with the rollout's step split into two marked functions (the "
+        "controller, the plant; tried 2026-12-22) the threads were balanced and the compile "
+        "took as long (4.8-5.1 s against 4.3-5.6 s, two fresh processes each). XLA's older loop "
+        "emitter changes only how the per-kernel rest is emitted (below), and the command "
+        "line's persistent compilation cache removes the compile from every run after the "
+        "first (see below).",
     ]
     lines += [
         "",
