@@ -265,9 +265,12 @@ def _one_kernel_call_of_read(fn, *args):
     (zeros of their shape inside, which XLA removes with the code that would read them), and
     the leaves of each argument passed as one flat vector per dtype (`_packed`): XLA's own
     simplifications inside the call may leave a parameter unread though fn reads it (a
-    select whose two sides agree), and a vector of many leaves keeps a reader."""
-    leaves, tree = jax.tree.flatten(args)
-    read = _read_inputs(jax.make_jaxpr(lambda *xs: fn(*tree.unflatten(xs)))(*leaves).jaxpr)
+    select whose two sides agree), and a vector of many leaves keeps a reader. fn is traced
+    once (`_Traced`; or was already): its jaxpr gives the liveness and is evaluated in the
+    call."""
+    traced = fn if isinstance(fn, _Traced) else _Traced(fn, *args)
+    leaves = jax.tree.leaves(args)
+    read = _read_inputs(traced.jaxpr.jaxpr)
     arg_of = [i for i, arg in enumerate(args) for _ in jax.tree.leaves(arg)]
     groups = [[x for x, r, a in zip(leaves, read, arg_of) if r and a == i] for i in range(len(args))]
     packed = [_packed(g) for g in groups]
@@ -275,9 +278,33 @@ def _one_kernel_call_of_read(fn, *args):
     def on_read(*vectors):
         given = iter([x for (_, layout), v in zip(packed, vectors) for x in _unpacked(v, layout)])
         full = [next(given) if r else jnp.zeros(jnp.shape(x), jnp.result_type(x)) for x, r in zip(leaves, read)]
-        return fn(*tree.unflatten(full))
+        return traced.evaluate(full)
 
     return one_kernel_call(on_read, *(v for v, _ in packed))
+
+
+class _Traced:
+    """fn traced once for args like these: its jaxpr (`jaxpr`), its outputs' shapes
+    (`out_shapes`, a pytree of ShapeDtypeStructs); called, the jaxpr is evaluated instead of
+    fn traced again (a marked call's function was traced for the liveness of its inputs, again
+    inside its jit, and a step's linearisation a third time for its residuals' size: with one
+    trace each the NPIC gradient's trace and lowering went from 2.57-3.03 s to 2.24-2.33 s,
+    2,000 steps, fresh processes alternately, 2026-12-22; the same program, bit for bit)."""
+
+    def __init__(self, fn, *args):
+        leaves, self._in_tree = jax.tree.flatten(args)
+        self.jaxpr, self.out_shapes = jax.make_jaxpr(lambda *xs: fn(*self._in_tree.unflatten(xs)),
+                                                     return_shape=True)(*leaves)
+
+    def evaluate(self, leaves):
+        """fn's outputs for the flat input leaves (in the order of the traced args' leaves)."""
+        outs = jax.core.eval_jaxpr(self.jaxpr.jaxpr, self.jaxpr.consts, *leaves)
+        return jax.tree.unflatten(jax.tree.structure(self.out_shapes), outs)
+
+    def __call__(self, *args):
+        leaves, in_tree = jax.tree.flatten(args)
+        assert in_tree == self._in_tree, (in_tree, self._in_tree)
+        return self.evaluate(leaves)
 
 
 def _packed(leaves):
@@ -374,9 +401,10 @@ def one_kernel_checkpoint(fn, *args, calls: int = 1):
     def fwd(*xs):
         values, differentiated = [x.value for x in xs], tuple(x.perturbed for x in xs)
         groups = _grouped(values, roles(differentiated))
-        kept = jax.eval_shape(linearized(differentiated), *groups)[1]
+        linearization = _Traced(linearized(differentiated), *groups)  # traced once: sized, then called
+        kept = linearization.out_shapes[1]
         if calls * sum(v.size * v.dtype.itemsize for v in kept) <= KEEP_LINEARISATION_BYTES:
-            out, vectors = one_kernel_unless_batched(linearized(differentiated), *groups)
+            out, vectors = one_kernel_unless_batched(linearization, *groups)
             return out, (vectors, _Static((differentiated, True)))
         out = one_kernel_unless_batched(evaluated, values[:n_args], values[n_args:])
         return out, (values, _Static((differentiated, False)))
