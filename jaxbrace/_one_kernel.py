@@ -228,10 +228,10 @@ def one_reverse_pass_here() -> bool:
     have no derivative). `jax.grad`, `jax.vjp`, `jax.value_and_grad` and `jax.linearize` all
     linearise the same way, so a `jax.linearize` whose linear map is then evaluated counts as
     one reverse pass (and raises), as does a transformation of a jit traced alone first."""
-    if batched_here():
+    if _BATCH_MINOR[0] or _trace_ctx is None:  # as `batched_here`
         return False
-    traces = _traces_in_sight()
-    return (not any(isinstance(trace, _JVPTrace) for trace in traces)
+    traces = _traces_in_sight()  # walked once for the three kinds
+    return (not any(isinstance(trace, (_BatchTrace, _JVPTrace)) for trace in traces)
             and sum(isinstance(trace, _LinearizeTrace) for trace in traces) <= 1)
 
 
@@ -295,11 +295,11 @@ class _Traced:
         leaves, self._in_tree = jax.tree.flatten(args)
         self.jaxpr, self.out_shapes = jax.make_jaxpr(lambda *xs: fn(*self._in_tree.unflatten(xs)),
                                                      return_shape=True)(*leaves)
+        self._out_tree = jax.tree.structure(self.out_shapes)
 
     def evaluate(self, leaves):
         """fn's outputs for the flat input leaves (in the order of the traced args' leaves)."""
-        outs = jax.core.eval_jaxpr(self.jaxpr.jaxpr, self.jaxpr.consts, *leaves)
-        return jax.tree.unflatten(jax.tree.structure(self.out_shapes), outs)
+        return self._out_tree.unflatten(jax.core.eval_jaxpr(self.jaxpr.jaxpr, self.jaxpr.consts, *leaves))
 
     def __call__(self, *args):
         leaves, in_tree = jax.tree.flatten(args)

@@ -441,8 +441,9 @@ def simulate(params: SimParams, scenario: Scenario, one_kernel: bool | None = No
     `jax.jvp(jax.grad(f), ...)`, `jax.hessian`) takes the per-kernel program; one that is
     not (a derivative of a jit of a gradient traced alone first) raises JAX's "Linearization
     failed to produce known values", as `jax.linearize`'s linear map raises "can't apply
-    forward-mode autodiff": pass one_kernel=False there. False: per kernel, also there (a batch's checkpointed gradient
-    is that program, bit for bit; it also takes second derivatives). True also inside your own jit: a checkpointed gradient of one rollout
+    forward-mode autodiff": pass one_kernel=False there. False: per kernel, also there (a
+    batch's checkpointed gradient is that program, bit for bit; it also takes second
+    derivatives). True also inside your own jit: a checkpointed gradient of one rollout
     through it (`Scenario.remat`) ran in 0.63x the time; a `jax.vmap`, `jax.jacrev` or
     `jb.vmap_minor` of it compiles only with
     `compiler_options=jb.rollout_compiler_options(one_kernel=True)` on your jit. A rollout
