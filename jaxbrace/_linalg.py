@@ -25,6 +25,7 @@ import contextvars
 
 import jax
 import jax.numpy as jnp
+from jax import lax
 from jax.ad_checkpoint import checkpoint_name
 from jax.custom_derivatives import SymbolicZero
 
@@ -320,22 +321,43 @@ def gauss_jordan(a, b, pivoting: bool = True):
       x (..., n, k).
 
     One elimination step per column clears the column above and below the pivot at once,
-    so the n steps are all the sequential work (no back-substitution pass).
+    so the n steps are all the sequential work (no back-substitution pass). The steps are a
+    `lax.scan` over j (column and row j read by `dynamic_slice`), so XLA and LLVM compile one
+    step instead of n: the values are those of the step written out n times with static
+    slices, bit for bit under XLA's default settings (tests/test_linalg.py; the seven
+    fingerprints of benchmarks/bit_identity.py unchanged), and inside the rollout's one
+    kernel the loop runs as fast (12.7 against 13.2 us per step, median of 15 interleaved
+    10,000-step NPIC rollouts; vmap_minor over 1,000 patients within noise, 6.3-6.8 against
+    5.9-6.7 us per patient-step). What it saves is compile time (2 cores, 2026-12-25): the
+    step traced with 2,886 equations instead of 3,520; the 2,000-step checkpointed gradient's
+    XLA compile 7.9 / 9.4 s against 9.9 / 11.0 s, the 10,000-step rollout's ~0.3 s less.
     """
     n = a.shape[-1]
     m = jnp.concatenate([a, b], axis=-1)  # (..., n, n + k)
     rows = jnp.arange(n)
-    # (columns and rows taken as j:j + 1 slices: one traced equation each, the same values)
-    for j in range(n):
+
+    def eliminate(m, j, pivot: bool):
+        """m with column j cleared (j a traced index); row j swapped first if pivot."""
         e_j = (rows == j).astype(m.dtype)
-        if pivoting and j < n - 1:
-            candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
+        row_j = lax.dynamic_slice_in_dim(m, j, 1, axis=-2)  # (..., 1, n + k)
+        if pivot:
+            column = lax.dynamic_slice_in_dim(m, j, 1, axis=-1)[..., 0]  # (..., n)
+            candidates = jnp.where(rows >= j, jnp.abs(column), -1.0)
             pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
             row_p = reread(mv(jnp.swapaxes(m, -1, -2), pick))  # the picked row
-            m = m + (e_j - pick)[..., :, None] * (row_p[..., None, :] - m[..., j:j + 1, :])
-        pivot_row = m[..., j:j + 1, :] / m[..., j:j + 1, j:j + 1]  # (..., 1, n + k)
+            m = m + (e_j - pick)[..., :, None] * (row_p[..., None, :] - row_j)
+            row_j = lax.dynamic_slice_in_dim(m, j, 1, axis=-2)
+        pivot_row = row_j / lax.dynamic_slice_in_dim(row_j, j, 1, axis=-1)  # (..., 1, n + k)
         # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.
-        m = m - (m[..., :, j:j + 1] - e_j[:, None]) * pivot_row
+        return m - (lax.dynamic_slice_in_dim(m, j, 1, axis=-1) - e_j[:, None]) * pivot_row
+
+    # The columns as a loop (one step compiled once) rather than unrolled: the same values
+    # bit for bit, ~n times less code for LLVM (see the docstring). The last column has no
+    # row below it to swap in, so with pivoting it is eliminated after the loop.
+    n_looped = n - 1 if pivoting else n
+    m, _ = lax.scan(lambda m, j: (eliminate(m, j, pivoting), None), m, jnp.arange(n_looped))
+    if n_looped < n:
+        m = eliminate(m, n - 1, False)
     return m[..., :, n:]
 
 

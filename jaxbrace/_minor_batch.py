@@ -9,8 +9,9 @@ this interpreter knows the layout. Rules (a batched value of sample shape s is s
   a batched predicate broadcast (by an elementwise operation or broadcast_in_dim) over
   BROADCAST_ONCE_MIN or more times its size is first computed in a kernel of its own
   (`_computed_once`: XLA would evaluate it again for every element);
-  broadcast, reshape, squeeze, slice, pad, transpose, reductions, argmax/argmin: the same
-  operation with the batch axis appended to their parameters;
+  broadcast, reshape, squeeze, slice, pad, transpose, reductions, argmax/argmin, and a
+  dynamic_slice whose start is not batched: the same operation with the batch axis
+  appended to their parameters;
   sin and cos, and the values the model marks with `_layout_hints.reread`: divided by
   exactly 1 (`_kept_in_a_kernel`), so that XLA computes them once instead of in every
   consumer (it copies cheap producers into each read of their elements);
@@ -303,6 +304,10 @@ def _rule(prim, vals, flags, params, size):
         return prim.bind(x, start_indices=tuple(params["start_indices"]) + (0,),
                          limit_indices=tuple(params["limit_indices"]) + (size,),
                          strides=None if strides is None else tuple(strides) + (1,))
+    if name == "dynamic_slice" and flags[0] and not any(flags[1:]) and len(vals) == x.ndim:
+        # a slice at the same (unbatched) place in every sample: gauss_jordan's column j
+        start = list(vals[1:]) + [jnp.zeros((), vals[1].dtype if len(vals) > 1 else jnp.int32)]
+        return prim.bind(x, *start, slice_sizes=tuple(params["slice_sizes"]) + (size,))
     if name == "transpose":
         perm = tuple(params["permutation"])
         return prim.bind(x, permutation=perm + (len(perm),))

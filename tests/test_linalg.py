@@ -8,6 +8,7 @@ import pytest
 
 import jaxbrace as jb
 from conftest import random_pose
+from jaxbrace.experiments.bench import traced_equations
 
 
 @pytest.mark.parametrize("n", [1, 3, 6, 18])
@@ -106,6 +107,96 @@ def test_structured_solves_match_lapack_on_the_brace(brace, torso, rng):
     a = np.array([[[0.0, 1.0, 2.0], [1.0, 0.0, 3.0], [4.0, -3.0, 8.0]]] * 2)
     b = np.ones((2, 3, 2))
     np.testing.assert_allclose(jax.jit(gauss_jordan)(a, b), np.linalg.solve(a, b), rtol=1e-12)
+
+
+def _gauss_jordan_unrolled(a, b, pivoting):
+    """The elimination of `gauss_jordan` written out column by column (its form until
+    2026-12-25), static slices: the reference its loop must reproduce bit for bit."""
+    from jaxbrace._layout_hints import reread
+    from jaxbrace._linalg import mv
+
+    n = a.shape[-1]
+    m = jnp.concatenate([a, b], axis=-1)
+    rows = jnp.arange(n)
+    for j in range(n):
+        e_j = (rows == j).astype(m.dtype)
+        if pivoting and j < n - 1:
+            candidates = jnp.where(rows >= j, jnp.abs(m[..., :, j]), -1.0)
+            pick = (rows == jnp.argmax(candidates, axis=-1)[..., None]).astype(m.dtype)
+            row_p = reread(mv(jnp.swapaxes(m, -1, -2), pick))
+            m = m + (e_j - pick)[..., :, None] * (row_p[..., None, :] - m[..., j:j + 1, :])
+        pivot_row = m[..., j:j + 1, :] / m[..., j:j + 1, j:j + 1]
+        m = m - (m[..., :, j:j + 1] - e_j[:, None]) * pivot_row
+    return m[..., :, n:]
+
+
+def _gauss_jordan_cases(rng, pivoting):
+    """(a, b) pairs: the brace's three 6 x 6 pivot blocks with 7 right-hand sides, an 18 x 18
+    system, a batch of 3 x 3; symmetric positive-definite a without pivoting."""
+    for shape, k in [((3, 6, 6), 7), ((18, 18), 3), ((2, 3, 3), 2)]:
+        a = rng.normal(size=shape)
+        if not pivoting:  # no row moves
+            a = np.swapaxes(a, -1, -2) @ a + shape[-1] * np.eye(shape[-1])
+        yield a, rng.normal(size=shape[:-1] + (k,))
+
+
+@pytest.mark.parametrize("pivoting", [True, False])
+def test_gauss_jordan_loop_solves_as_the_unrolled_elimination(rng, pivoting):
+    """The column loop agrees with the unrolled elimination and with LAPACK, under jax.vmap
+    and jb.vmap_minor too, and traces one column's step instead of n. (Here, under the
+    suite's LLVM -O0 and older emitter, to round-off; with the command line's XLA settings
+    bit for bit: the next test.)"""
+    from jaxbrace._linalg import gauss_jordan
+
+    def close(got, want, rtol=1e-12):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=rtol, atol=rtol * np.max(np.abs(want)))
+
+    for a, b in _gauss_jordan_cases(rng, pivoting):
+        got = jax.jit(lambda a, b: gauss_jordan(a, b, pivoting))(a, b)
+        close(got, jax.jit(lambda a, b: _gauss_jordan_unrolled(a, b, pivoting))(a, b))
+        close(got, np.linalg.solve(a, b), rtol=1e-9)
+    a, b = next(_gauss_jordan_cases(rng, pivoting))
+    for batching in (jax.vmap, jb.vmap_minor):
+        close(jax.jit(batching(lambda a, b: gauss_jordan(a, b, pivoting)))(a, b), np.linalg.solve(a, b), rtol=1e-9)
+    for n in (6, 18):  # one column's step traced (twice with pivoting: the last column's)
+        loop, unrolled = (traced_equations(jax.make_jaxpr(lambda a, b: fn(a, b, pivoting))(
+            np.eye(n), np.ones((n, 1))).jaxpr) for fn in (gauss_jordan, _gauss_jordan_unrolled))
+        assert 2.5 * loop < unrolled, (n, loop, unrolled)
+
+
+_BIT_FOR_BIT_PROBE = """
+import jax, numpy as np
+import jax.numpy as jnp
+jax.config.update("jax_enable_x64", True)
+from jaxbrace._linalg import gauss_jordan
+{reference}
+{cases}
+rng = np.random.default_rng(20261213)
+same = []
+for pivoting in (True, False):
+    for a, b in _gauss_jordan_cases(rng, pivoting):
+        for batching in (lambda f: f, jax.vmap)[:a.ndim - 1]:  # vmap over the batches of matrices
+            got = jax.jit(batching(lambda a, b: gauss_jordan(a, b, pivoting)))(a, b)
+            want = jax.jit(batching(lambda a, b: _gauss_jordan_unrolled(a, b, pivoting)))(a, b)
+            same.append(bool(np.array_equal(np.asarray(got), np.asarray(want))))
+print(same)
+"""
+
+
+def test_gauss_jordan_loop_is_the_unrolled_elimination_bit_for_bit():
+    """With XLA's default settings (the command line's; a fresh process without the suite's
+    XLA_FLAGS), the loop's solutions are the unrolled elimination's bit for bit, batched or
+    not: why the rollout's records and gradients did not move when it replaced it."""
+    import inspect
+    import os
+    import subprocess
+    import sys
+
+    script = _BIT_FOR_BIT_PROBE.format(reference=inspect.getsource(_gauss_jordan_unrolled),
+                                       cases=inspect.getsource(_gauss_jordan_cases))
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", jb._devices.FAST_COMPILE_ENV)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == str([True] * 10), out.stdout + out.stderr[-2000:]
 
 
 def test_contraction_tangents_change_the_derivatives_code_not_the_numbers(rng):

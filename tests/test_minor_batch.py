@@ -69,6 +69,22 @@ def test_fallback_primitives_shared_inputs_and_in_axes_pytrees():
            jax.vmap(fn, in_axes=({"a": 0, "b": 0}, None))(x, shared))
 
 
+def test_a_dynamic_slice_at_an_unbatched_start_stays_batch_minor():
+    """dynamic_slice of a batched operand at a start shared by the batch (gauss_jordan's
+    column j inside its loop) is sliced in place, the batch axis appended (no transpose to
+    the front and back), with jax.vmap's values; a batched start goes through vmap's rule."""
+    def column(m, j):
+        return jax.lax.dynamic_slice_in_dim(m, j, 1, axis=-1) * 2.0
+
+    m = jnp.asarray(np.random.default_rng(3).normal(size=(4, 6, 7)))
+    shared = jax.vmap(column, in_axes=(0, None))(m, 3)
+    np.testing.assert_array_equal(jb.vmap_minor(column, in_axes=(0, None))(m, 3), shared)
+    jaxpr = jax.make_jaxpr(jb.vmap_minor(column, in_axes=(0, None)))(m, 3).jaxpr
+    assert traced_equations(jaxpr, "transpose") == 2  # the batch to the back at the input, to the front at the output
+    starts = jnp.array([0, 2, 5, 6])
+    np.testing.assert_array_equal(jb.vmap_minor(column)(m, starts), jax.vmap(column)(m, starts))
+
+
 @pytest.mark.parametrize("args, in_axes, message", [
     ((jnp.ones((3, 2)), jnp.ones((4, 2))), 0, "one common leading size"),
     ((jnp.ones(3), jnp.ones(3)), None, "no batched input"),
