@@ -13,12 +13,12 @@ cannot deadlock, and it vmaps and shards like any other jnp code; for a batch of
 
 `solve`'s elimination is unrolled over the n columns (n is static and small: 3, 6 or 18)
 and works on the shrinking trailing block (~n^3/3 flops); the brace's structured solves
-eliminate their 6 x 6 blocks by Gauss-Jordan steps in a loop (`gauss_jordan`). Derivatives go through
-`lax.custom_linear_solve`, as jnp.linalg.solve's do (implicit differentiation: a
-tangent or cotangent costs one more solve, with a or a^T), instead of differentiating
-through the elimination; for reverse mode (`contraction_tangents`), the brace's two
-structured solves instead keep the inverses of their 6 x 6 pivot blocks from the same
-elimination, so that a cotangent costs matrix-vector products.
+eliminate their 6 x 6 blocks by Gauss-Jordan steps in a loop (`gauss_jordan`).
+Derivatives go through `lax.custom_linear_solve`, as jnp.linalg.solve's do (implicit
+differentiation: a tangent or cotangent costs one more solve, with a or a^T), instead of
+differentiating through the elimination; for reverse mode (`contraction_tangents`), the
+brace's two structured solves instead keep the inverses of their 6 x 6 pivot blocks from
+the same elimination, so that a cotangent costs matrix-vector products.
 """
 
 import contextlib
