@@ -27,6 +27,7 @@ Since the one-kernel step became the default of `jb.simulate` on arrays and of `
 (2026-12-21, eighth session), that AVX-512 host gives alone 63e9ab69a79f and minor
 54042facac19, the other four as before. Since a single checkpointed gradient is one-kernel
 per pass (2026-12-22), grad is c1e9b55088a7 there and gradpk ed9013794768 (the grad of before).
+All seven unchanged there when `_linalg.gauss_jordan` became a loop over its columns (2026-12-25).
 """
 
 import hashlib
