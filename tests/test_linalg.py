@@ -186,7 +186,8 @@ print(same)
 def test_gauss_jordan_loop_is_the_unrolled_elimination_bit_for_bit():
     """With XLA's default settings (the command line's; a fresh process without the suite's
     XLA_FLAGS), the loop's solutions are the unrolled elimination's bit for bit, batched or
-    not: why the rollout's records and gradients did not move when it replaced it."""
+    not: why the Euler rollout's records and gradients did not move when it replaced it
+    (`benchmarks/bit_identity.py`; an RK4 rollout's moved by round-off)."""
     import inspect
     import os
     import subprocess
