@@ -321,18 +321,21 @@ def gauss_jordan(a, b, pivoting: bool = True):
     Returns:
       x (..., n, k).
 
-    One elimination step per column clears the column above and below the pivot at once,
-    so the n steps are all the sequential work (no back-substitution pass). The steps are a
-    `lax.scan` over j (column and row j read by `dynamic_slice`), so XLA and LLVM compile one
-    step instead of n: the values are those of the step written out n times with static
-    slices, bit for bit under XLA's default settings (tests/test_linalg.py) and in the
-    Euler rollouts and gradients of benchmarks/bit_identity.py (its seven fingerprints
-    unchanged), to round-off elsewhere (the reproduction's RK4 rollouts, one-kernel, moved
-    by up to 1.7e-13 relative); inside the rollout's one kernel the loop runs as fast (12.7 against 13.2 us per step, median of 15 interleaved
-    10,000-step NPIC rollouts; vmap_minor over 1,000 patients within noise, 6.3-6.8 against
-    5.9-6.7 us per patient-step). What it saves is compile time (2 cores, 2026-12-25): the
-    step traced with 2,886 equations instead of 3,520; the 2,000-step checkpointed gradient's
-    XLA compile 7.9 / 9.4 s against 9.9 / 11.0 s, the 10,000-step rollout's ~0.3 s less.
+    One elimination step per column clears the column above and below the pivot at once, so
+    the n steps are all the sequential work (no back-substitution pass). The steps are a
+    `lax.scan` over j (column and row j read by `dynamic_slice`), so XLA and LLVM compile
+    one step instead of n: the values are those of the step written out n times with static
+    slices, bit for bit under XLA's default settings (tests/test_linalg.py) and in the Euler
+    rollouts and gradients of benchmarks/bit_identity.py (its seven fingerprints unchanged),
+    to round-off elsewhere (the reproduction's RK4 rollouts, one-kernel, moved by up to
+    1.7e-13 relative). Inside the rollout's one kernel the loop runs as fast (12.7 against
+    13.2 us per step, median of 15 interleaved 10,000-step NPIC rollouts; vmap_minor over
+    1,000 patients within noise, 6.3-6.8 against 5.9-6.7 us per patient-step). What it saves
+    is compile work (2026-12-25): the step traced with 2,886 equations instead of 3,520,
+    LLVM given 13 % fewer lines of IR for the rollout (45,400 -> 39,528) and 8 % fewer for
+    the checkpointed gradient (113,799 -> 104,433); the 2,000-step gradient's lower +
+    compile 11.2-14.5 s against 12.7-16.8 s (four fresh processes each, alternately, on a
+    shared 2-core host).
     """
     n = a.shape[-1]
     m = jnp.concatenate([a, b], axis=-1)  # (..., n, n + k)

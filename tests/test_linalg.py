@@ -149,7 +149,8 @@ def test_gauss_jordan_loop_solves_as_the_unrolled_elimination(rng, pivoting):
     from jaxbrace._linalg import gauss_jordan
 
     def close(got, want, rtol=1e-12):
-        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=rtol, atol=rtol * np.max(np.abs(want)))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=rtol,
+                                   atol=rtol * np.max(np.abs(want)))
 
     for a, b in _gauss_jordan_cases(rng, pivoting):
         got = jax.jit(lambda a, b: gauss_jordan(a, b, pivoting))(a, b)
@@ -157,7 +158,8 @@ def test_gauss_jordan_loop_solves_as_the_unrolled_elimination(rng, pivoting):
         close(got, np.linalg.solve(a, b), rtol=1e-9)
     a, b = next(_gauss_jordan_cases(rng, pivoting))
     for batching in (jax.vmap, jb.vmap_minor):
-        close(jax.jit(batching(lambda a, b: gauss_jordan(a, b, pivoting)))(a, b), np.linalg.solve(a, b), rtol=1e-9)
+        batched = jax.jit(batching(lambda a, b: gauss_jordan(a, b, pivoting)))
+        close(batched(a, b), np.linalg.solve(a, b), rtol=1e-9)
     for n in (6, 18):  # one column's step traced (twice with pivoting: the last column's)
         loop, unrolled = (traced_equations(jax.make_jaxpr(lambda a, b: fn(a, b, pivoting))(
             np.eye(n), np.ones((n, 1))).jaxpr) for fn in (gauss_jordan, _gauss_jordan_unrolled))
@@ -195,7 +197,8 @@ def test_gauss_jordan_loop_is_the_unrolled_elimination_bit_for_bit():
 
     script = _BIT_FOR_BIT_PROBE.format(reference=inspect.getsource(_gauss_jordan_unrolled),
                                        cases=inspect.getsource(_gauss_jordan_cases))
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", jb._devices.FAST_COMPILE_ENV)}
+    suite_only = ("XLA_FLAGS", jb._devices.FAST_COMPILE_ENV)
+    env = {k: v for k, v in os.environ.items() if k not in suite_only}
     out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == str([True] * 10), out.stdout + out.stderr[-2000:]
 

@@ -80,7 +80,8 @@ def test_a_dynamic_slice_at_an_unbatched_start_stays_batch_minor():
     shared = jax.vmap(column, in_axes=(0, None))(m, 3)
     np.testing.assert_array_equal(jb.vmap_minor(column, in_axes=(0, None))(m, 3), shared)
     jaxpr = jax.make_jaxpr(jb.vmap_minor(column, in_axes=(0, None)))(m, 3).jaxpr
-    assert traced_equations(jaxpr, "transpose") == 2  # the batch to the back at the input, to the front at the output
+    # two transposes: the batch to the back at the input, to the front at the output
+    assert traced_equations(jaxpr, "transpose") == 2
     starts = jnp.array([0, 2, 5, 6])
     np.testing.assert_array_equal(jb.vmap_minor(column)(m, starts), jax.vmap(column)(m, starts))
 
