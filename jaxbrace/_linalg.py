@@ -356,9 +356,9 @@ def gauss_jordan(a, b, pivoting: bool = True):
         # row j becomes pivot_row; every other row i loses m[i, j] * pivot_row.
         return m - (lax.dynamic_slice_in_dim(m, j, 1, axis=-1) - e_j[:, None]) * pivot_row
 
-    # The columns as a loop (one step compiled once) rather than unrolled: the same values
-    # bit for bit, ~n times less code for LLVM (see the docstring). The last column has no
-    # row below it to swap in, so with pivoting it is eliminated after the loop.
+    # The columns as a loop (one step compiled once) rather than unrolled: ~n times less
+    # code for LLVM, the same values but for round-off in some programs (see the docstring).
+    # The last column has no row below it to swap in, so with pivoting it comes after the loop.
     n_looped = n - 1 if pivoting else n
     m, _ = lax.scan(lambda m, j: (eliminate(m, j, pivoting), None), m, jnp.arange(n_looped))
     if n_looped < n:

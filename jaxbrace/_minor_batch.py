@@ -304,10 +304,11 @@ def _rule(prim, vals, flags, params, size):
         return prim.bind(x, start_indices=tuple(params["start_indices"]) + (0,),
                          limit_indices=tuple(params["limit_indices"]) + (size,),
                          strides=None if strides is None else tuple(strides) + (1,))
-    if name == "dynamic_slice" and flags[0] and not any(flags[1:]) and len(vals) == x.ndim:
+    if name == "dynamic_slice" and flags[0] and not any(flags[1:]) and len(vals) == x.ndim > 1:
         # a slice at the same (unbatched) place in every sample: gauss_jordan's column j
-        start = list(vals[1:]) + [jnp.zeros((), vals[1].dtype if len(vals) > 1 else jnp.int32)]
-        return prim.bind(x, *start, slice_sizes=tuple(params["slice_sizes"]) + (size,))
+        batch_start = jnp.zeros((), vals[1].dtype)
+        sizes = tuple(params["slice_sizes"]) + (size,)
+        return prim.bind(x, *vals[1:], batch_start, slice_sizes=sizes)
     if name == "transpose":
         perm = tuple(params["permutation"])
         return prim.bind(x, permutation=perm + (len(perm),))
